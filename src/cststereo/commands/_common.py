@@ -10,10 +10,11 @@ from cststereo.errors import ConfigError
 
 def add_runtime_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("runtime")
-    g.add_argument("--device", default="cpu", help="torch device, e.g. cpu, cuda, cuda:1, mps (default: cpu)")
+    g.add_argument("--device", default=None, help="torch device: cpu, cuda, cuda:N or mps (default: cpu)")
     g.add_argument("--threads", type=int, default=None,
                    help="CPU threads for torch (default: torch's choice; set it when running jobs side by side)")
-    g.add_argument("--no-progress", action="store_true", help="disable progress bars")
+    g.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (training still prints a plain line every few steps)")
 
 
 def add_model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
@@ -31,9 +32,38 @@ def setup_runtime(args) -> None:
 
     if getattr(args, "threads", None):
         torch.set_num_threads(int(args.threads))
-    dev = getattr(args, "device", "cpu")
-    if dev.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"--device {dev}: CUDA is not available on this machine; use --device cpu")
+    given = getattr(args, "device", None)
+    args.device_given = given is not None
+    args.device = check_device(given if given is not None else "cpu")
+
+
+def check_device(dev: str, option: str = "--device") -> str:
+    """``dev`` when it names a device this machine has (cpu, cuda, cuda:N, mps); else a one-line
+    ConfigError saying what to use instead."""
+    import re
+
+    import torch
+
+    text = str(dev).strip()
+    if text == "cpu":
+        return text
+    m = re.fullmatch(r"cuda(?::(\d+))?", text)
+    if m:
+        if not torch.cuda.is_available():
+            raise ConfigError(f"{option} {text}: CUDA is not available on this machine "
+                              "(no NVIDIA GPU or a CPU-only torch); use --device cpu")
+        n = torch.cuda.device_count()
+        if m.group(1) is not None and int(m.group(1)) >= n:
+            raise ConfigError(f"{option} {text}: this machine has {n} CUDA device(s), cuda:0..cuda:{n - 1}")
+        return text
+    if text == "mps":
+        mps = getattr(torch.backends, "mps", None)
+        if mps is None or not mps.is_available():
+            raise ConfigError(f"{option} mps: the Apple GPU (MPS) is not available on this machine; "
+                              "use --device cpu" + (" or cuda" if torch.cuda.is_available() else ""))
+        return text
+    hint = " (for an NVIDIA GPU write cuda)" if text.lower() in ("gpu", "nvidia", "cuda0") else ""
+    raise ConfigError(f"{option} {text}: unknown device{hint}; use cpu, cuda, cuda:N or mps")
 
 
 def load_model(args):
@@ -72,3 +102,124 @@ def list_files(spec: str, suffixes: tuple[str, ...]) -> list:
     if not p.exists():
         raise FileNotFoundError(2, "no such file or directory", spec)
     return [p]
+
+
+# -- training runs that cannot be lost (train, selftrain) ---------------------------------------
+
+def add_run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out exactly; alone it reads the saved config.json "
+                        "(--set steps=N extends the run)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh in an --out that holds a run (deletes its checkpoints, trainer state and log)")
+
+
+def resume_alone_config(cls, out: str):
+    """The config saved in ``out/config.json`` as a ``cls`` (for a ``--resume`` without a recipe)."""
+    from pathlib import Path
+
+    from cststereo.config import from_dict
+
+    path = Path(out) / "config.json"
+    if not path.is_file():
+        raise ConfigError(f"--resume: {out} holds no run (no config.json); start one without --resume")
+    return from_dict(cls, json.loads(path.read_text()))
+
+
+def saved_device(out: str) -> str | None:
+    from pathlib import Path
+
+    path = Path(out) / "config.json"
+    try:
+        return json.loads(path.read_text()).get("device")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def check_run_out(out: str, *, resume: bool, overwrite: bool, command: str) -> bool:
+    """Refuse to start a run over another one; returns True when ``out`` did not exist yet.
+
+    A fresh run into an ``out`` that holds a run needs ``--overwrite`` (which removes the old
+    run's files first); ``--resume`` needs a saved trainer state.
+    """
+    from pathlib import Path
+
+    from cststereo.engine.trainer import clear_run_dir, holds_run, saved_step
+
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a folder")
+    if resume and overwrite:
+        raise ConfigError("give --resume (continue the run) or --overwrite (start afresh), not both")
+    if resume:
+        if not (path / "trainer_state.pt").exists():
+            raise ConfigError(f"--resume: {out} holds no saved step (no trainer_state.pt); "
+                              f"start the run without --resume" + (" --overwrite" if holds_run(path) else ""))
+        return False
+    if holds_run(path):
+        if not overwrite:
+            step = saved_step(path)
+            what = f"a run saved at step {step}" if step is not None else "a run (config.json or log.jsonl)"
+            raise ConfigError(f"--out {out} already holds {what}; continue it with "
+                              f"cststereo {command} --out {out} --resume, start afresh with --overwrite "
+                              "(deletes its checkpoints and log), or choose another --out")
+        clear_run_dir(path)
+    return not path.exists()
+
+
+def resume_command(command: str, args) -> str:
+    import shlex
+
+    cmd = f"cststereo {command} --out {shlex.quote(str(args.out))} --resume"
+    if getattr(args, "threads", None):
+        cmd += f" --threads {args.threads}"
+    return cmd
+
+
+def guard_run(fn, args, *, command: str, created: bool, total_steps: int):
+    """Run ``fn()``; on Ctrl-C name the last saved step and the resume command (exit 130); after a
+    failure that saved no step, remove what the run wrote (and ``--out`` if the run created it)."""
+    import sys
+    from pathlib import Path
+
+    from cststereo.engine.trainer import clear_run_dir
+
+    out = Path(args.out)
+
+    def saved():
+        try:
+            from cststereo.engine.trainer import saved_step
+
+            return saved_step(out)
+        except Exception:  # a state that cannot be read counts as none
+            return None
+
+    def cleanup():
+        if saved() is None and not getattr(args, "resume", False):
+            clear_run_dir(out)
+            if created and out.is_dir() and not any(out.iterdir()):
+                out.rmdir()
+
+    try:
+        return fn()
+    except KeyboardInterrupt:
+        step = saved()
+        if step is None:
+            cleanup()
+            print(f"cststereo {command}: interrupted before the first checkpoint; nothing was saved"
+                  + ("" if out.exists() else f" ({out} removed)"), file=sys.stderr)
+        else:
+            print(f"cststereo {command}: interrupted; the last saved step is {step} of {total_steps} in {out}; "
+                  f"continue with: {resume_command(command, args)}", file=sys.stderr)
+        return 130
+    except BaseException:
+        cleanup()
+        raise
+
+
+def finished_message(command: str, args, step: int, steps: int) -> str:
+    import shlex
+
+    return (f"the run in {args.out} is finished (step {step} of steps={steps}); nothing to do. To train "
+            f"longer: cststereo {command} --out {shlex.quote(str(args.out))} --resume --set steps=N with N > {step}")

@@ -31,7 +31,7 @@ def add_arguments(p) -> None:
     p.add_argument("--quick", action="store_true", help="a short run (a few steps) to check the set-up")
     p.add_argument("--checkpoint", "-c", default="raft_stereo_tiny-synth", help="pretrained model to start from")
     p.add_argument("--left", default=None, help="your left image(s): file, folder or glob")
-    p.add_argument("--right", default=None, help="your right image(s), matched by file stem")
+    p.add_argument("--right", default=None, help="your right image(s), paired by name as in predict --help")
     p.add_argument("--gt", default=None, help="optional ground truth disparity file(s) for evaluation only")
     p.add_argument("--scale", type=float, default=None,
                    help="resize the real pairs by this factor (default 0.5 for Motorcycle, 1 for your pairs)")

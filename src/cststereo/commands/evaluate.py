@@ -26,7 +26,10 @@ def add_arguments(p) -> None:
     from cststereo.commands._common import add_model_args, add_runtime_args
 
     add_model_args(p)
-    p.add_argument("--dataset", required=True, help="registered dataset: " + ", ".join(DATASET_NAMES))
+    p.add_argument("--dataset", required=True,
+                   help="registered dataset: " + ", ".join(DATASET_NAMES) + " (folder: --root DIR with left/, "
+                        "right/, disp/, paired by name; pairs: files, --data left=L.png --data right=R.png "
+                        "--data gt=G.pfm, or JSON lists)")
     p.add_argument("--root", default=None, help="dataset root folder")
     p.add_argument("--data", action="append", default=[], metavar="KEY=VALUE",
                    help="extra dataset option, e.g. split=TEST, resolution=H, scale=0.5 (repeatable)")

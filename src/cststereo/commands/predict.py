@@ -8,7 +8,8 @@ Predict the left view's disparity for rectified stereo pairs. For each pair writ
 printed) and with --kitti <name>_kitti.png (uint16, d*256). With --confidence also the
 consistency maps w_rc (multi-resolution), w_ic (iterations) and w_soft = w_rc * w_ic.
 
---left/--right take a file each, a folder each (pairs matched by file stem) or quoted globs.
+--left/--right take a file each, a folder each or quoted globs; pairs are matched by name: the
+same file stem, or stems that differ only in _L/_R, left/right, im0/im1 or view1/view5.
 
 Examples:
   cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred
@@ -35,22 +36,31 @@ def add_arguments(p) -> None:
 
 
 def _pairs(left: str, right: str) -> list[tuple[str, str]]:
-    """Left/right files, folders (matched by stem) or globs -> list of (left, right) paths."""
+    """Left/right files, folders or globs -> list of (left, right) paths, paired by name (the
+    same stem, or stems that differ only in _L/_R, left/right, im0/im1, view1/view5). One file
+    given on each side is paired as given (with a note when the names do not correspond)."""
+    import sys
+    from pathlib import Path
+
     from cststereo.commands._common import list_files
+    from cststereo.data.datasets import PAIR_NAMING, match_pairs, unmatched_left
     from cststereo.errors import InputError
 
     lefts, rights = list_files(left, IMAGE_SUFFIXES), list_files(right, IMAGE_SUFFIXES)
     if not lefts:
         raise InputError(f"no left images found for {left!r}")
-    if len(lefts) == 1 and len(rights) == 1:
+    if not rights:
+        raise InputError(f"no right images found for {right!r}")
+    matched = match_pairs(lefts, rights)
+    if matched is None and len(lefts) == 1 and len(rights) == 1 and Path(left).is_file() and Path(right).is_file():
+        print(f"cststereo: note: pairing {lefts[0]} with {rights[0]} as given; their names do not "
+              f"correspond ({PAIR_NAMING})", file=sys.stderr)
         return [(str(lefts[0]), str(rights[0]))]
-    by_stem = {q.stem: q for q in rights}
-    pairs = []
-    for q in lefts:
-        if q.stem not in by_stem:
-            raise InputError(f"no right image with stem {q.stem!r} for left image {q}")
-        pairs.append((str(q), str(by_stem[q.stem])))
-    return pairs
+    if matched is None:
+        q = unmatched_left(lefts, rights)
+        raise InputError(f"no right image for left image {q} among the {len(rights)} of {right!r}; "
+                         f"left and right images are paired by {PAIR_NAMING}")
+    return [(str(lq), str(rq)) for _, lq, rq in matched]
 
 
 def run(args) -> int:

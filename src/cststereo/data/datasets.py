@@ -222,7 +222,7 @@ def _nonempty(files: list[PairFiles], dataset: str, where: Path, layout: str) ->
     return files
 
 
-_NO_LABELS = " (pass labels=False to read the images only)"
+_NO_LABELS = " (to read the images only: --data labels=false on the command line, labels=False in Python)"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -558,8 +558,71 @@ class Holopix50k(PairListDataset):
 
 _FOLDER_LAYOUT = """\
   <root>/left/<stem>.<png|jpg|...>, <root>/right/<stem>.<same or other image suffix>
+  (or stems that differ only in _L/_R, left/right, im0/im1, view1/view5: left/0001_L.png, right/0001_R.png)
   optional <root>/disp/<stem>.{pfm,png (16-bit, value / disp_scale),npy}
   optional <root>/nocc/<stem>.png (255 = visible in both views)"""
+
+
+# How a left and a right image may be named apart, besides the same file stem: the left token
+# and the right token, each standing alone in the stem (between non-alphanumerics or at an end),
+# e.g. 0001_L / 0001_R, left_0001 / right_0001, scene-im0 / scene-im1, Art_view1 / Art_view5.
+PAIR_CONVENTIONS = (("L", "R"), ("left", "right"), ("im0", "im1"), ("view1", "view5"))
+PAIR_NAMING = ("the same file stem, or stems that differ only in _L/_R, left/right, im0/im1 or view1/view5 "
+               "(e.g. 0001_L.png / 0001_R.png)")
+
+
+def _token_key(stem: str, token: str) -> str | None:
+    """``stem`` with its last stand-alone ``token`` (any case) replaced by '*', or None."""
+    import re
+
+    hits = list(re.finditer(rf"(?<![A-Za-z0-9]){re.escape(token)}(?![A-Za-z0-9])", stem, flags=re.IGNORECASE))
+    if not hits:
+        return None
+    m = hits[-1]
+    return stem[:m.start()] + "*" + stem[m.end():]
+
+
+def _plain_name(key: str) -> str:
+    """A pair's name from a convention key: the token and the separator next to it dropped."""
+    import re
+
+    name = re.sub(r"[_\-. ]*\*[_\-. ]*", "_", key).strip("_")
+    return name or key.replace("*", "").strip("_-. ")
+
+
+def match_pairs(lefts: Sequence[Path], rights: Sequence[Path]) -> list[tuple[str, Path, Path]] | None:
+    """Pair left and right image files by name: ``(name, left, right)`` sorted as ``lefts``.
+
+    Same stems first; otherwise the first of :data:`PAIR_CONVENTIONS` under which every left
+    image finds exactly one right image (then the name is the stem without the token, e.g.
+    0001_L -> 0001). Right images without a left are ignored. None when no rule pairs them all.
+    """
+    lefts, rights = [Path(p) for p in lefts], [Path(p) for p in rights]
+    if not lefts:
+        return None
+    by_stem: dict[str, Path] = {}
+    for r in rights:
+        by_stem.setdefault(r.stem, r)
+    if all(q.stem in by_stem for q in lefts):
+        return [(q.stem, q, by_stem[q.stem]) for q in lefts]
+    for ltok, rtok in PAIR_CONVENTIONS:
+        lkeys = [_token_key(q.stem, ltok) for q in lefts]
+        if None in lkeys or len(set(lkeys)) != len(lkeys):
+            continue
+        rkeys: dict[str, list[Path]] = {}
+        for r in rights:
+            k = _token_key(r.stem, rtok)
+            if k is not None:
+                rkeys.setdefault(k, []).append(r)
+        if all(len(rkeys.get(k, ())) == 1 for k in lkeys):
+            return [(_plain_name(k) or q.stem, q, rkeys[k][0]) for k, q in zip(lkeys, lefts)]
+    return None
+
+
+def unmatched_left(lefts: Sequence[Path], rights: Sequence[Path]) -> Path:
+    """The first left image that has no right image of the same stem (for an error message)."""
+    stems = {Path(r).stem for r in rights}
+    return next((Path(q) for q in lefts if Path(q).stem not in stems), Path(lefts[0]))
 
 
 def _by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
@@ -573,9 +636,11 @@ def _by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
     return out
 
 
-@register_dataset("folder", "generic folder: left/, right/, optional disp/ and nocc/, matched by file stem")
+@register_dataset("folder", "generic folder: left/, right/, optional disp/ and nocc/, matched by file name")
 class FolderDataset(PairListDataset):
-    """Any pairs in ``left/`` + ``right/`` matched by stem; ``disp/`` and ``nocc/`` when present.
+    """Any pairs in ``left/`` + ``right/`` matched by name (:func:`match_pairs`: the same stem, or
+    stems that differ only in _L/_R, left/right, im0/im1, view1/view5); ``disp/`` and ``nocc/``
+    when present, named like the left image or like the pair (0001 for 0001_L / 0001_R).
 
     When ``disp/`` exists every left image needs a disparity (same for ``nocc/``).
     ``disp_scale``: divisor for 16-bit PNG disparity (default 256, KITTI convention).
@@ -593,22 +658,27 @@ class FolderDataset(PairListDataset):
         disps = _by_stem(base / "disp", DISP_SUFFIXES) if labels and (base / "disp").is_dir() else None
         noccs = _by_stem(base / "nocc", (".png",)) if disps is not None and (base / "nocc").is_dir() else None
         files = []
-        for stem, left in lefts.items():
-            if stem not in rights:
-                raise FileFormatError(f"folder: left image {left} has no right image {base / 'right' / stem}.*")
-            disp = self._label(disps, stem, left, base / "disp")
-            nocc = self._label(noccs, stem, left, base / "nocc")
-            files.append(PairFiles(stem, left, rights[stem], disp=disp, disp_scale=disp_scale, nocc_mask=nocc))
+        matched = match_pairs(list(lefts.values()), list(rights.values())) if lefts else []
+        if matched is None:
+            left = unmatched_left(list(lefts.values()), list(rights.values()))
+            raise FileFormatError(f"folder: left image {left} has no right image in {base / 'right'}; "
+                                  f"left and right images are paired by {PAIR_NAMING}")
+        for name, left, right in matched:
+            disp = self._label(disps, (left.stem, name), left, base / "disp")
+            nocc = self._label(noccs, (left.stem, name), left, base / "nocc")
+            files.append(PairFiles(name, left, right, disp=disp, disp_scale=disp_scale, nocc_mask=nocc))
         _nonempty(files, "folder", base, self.LAYOUT)
         super().__init__(files, dataset="folder", labels=labels, limit=limit, scale=scale)
 
     @staticmethod
-    def _label(found: dict[str, Path] | None, stem: str, left: Path, folder: Path) -> Path | None:
+    def _label(found: dict[str, Path] | None, stems: tuple[str, ...], left: Path, folder: Path) -> Path | None:
+        """The label named like the left image (or like the pair, e.g. 0001 for 0001_L)."""
         if found is None:
             return None
-        if stem not in found:
-            raise FileFormatError(f"folder: left image {left} has no label {folder / stem}.*{_NO_LABELS}")
-        return found[stem]
+        for stem in stems:
+            if stem in found:
+                return found[stem]
+        raise FileFormatError(f"folder: left image {left} has no label {folder / stems[0]}.*{_NO_LABELS}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -663,7 +733,14 @@ class Motorcycle(Dataset):
 @register_dataset("pairs", "explicit lists of left/right image files (optional GT files), e.g. a user's own pairs")
 class Pairs(PairListDataset):
     """``left``/``right``: lists of image paths (same length, paired in order); ``gt``: optional
-    list of disparity files (.pfm, KITTI .png, .npy) for evaluation. Names are the left stems."""
+    list of disparity files (.pfm, KITTI .png, .npy) for evaluation. Names are the left stems.
+
+    On the command line: ``--dataset pairs --data left=L.png --data right=R.png [--data gt=G.pfm]``,
+    or lists: ``--data 'left=["a_L.png","b_L.png"]'``. For a folder of pairs use ``folder``."""
+
+    USAGE = ("pairs takes lists of files, not a root folder: --data left=L.png --data right=R.png "
+             "[--data gt=GT.pfm] (or JSON lists, --data 'left=[\"a.png\",\"b.png\"]'); for a folder "
+             "holding left/ and right/ use --dataset folder --root DIR")
 
     def __init__(self, left: Sequence[str], right: Sequence[str], gt: Sequence[str] | None = None, *,
                  labels: bool = True, limit: int | None = None, scale: float = 1.0):

@@ -46,4 +46,49 @@ def build_dataset(name: str, **kwargs):
     if name not in _DATASETS:
         known = ", ".join(sorted(_DATASETS))
         raise ConfigError(f"unknown dataset {name!r}; known datasets: {known}")
-    return _DATASETS[name](**kwargs)
+    fn = _DATASETS[name]
+    missing = _check_options(name, fn, kwargs)
+    if missing == ["root"]:  # the reader says what its root folder must hold
+        kwargs = {**kwargs, "root": None}
+    return fn(**kwargs)
+
+
+def dataset_options(name: str) -> list[str]:
+    """The keyword options the dataset ``name`` accepts (``--data KEY=VALUE`` and ``--root``)."""
+    import inspect
+
+    _ensure_loaded()
+    params = inspect.signature(_DATASETS[name]).parameters.values()
+    return [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+
+
+def _check_options(name: str, fn, kwargs: dict) -> list[str]:
+    """Unknown or missing options are a one-line ConfigError naming the allowed ones (not a
+    TypeError); a missing ``root`` alone is returned for the reader to explain its layout."""
+    import inspect
+
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):  # pragma: no cover - builtins without a signature
+        return []
+    params = sig.parameters
+    if any(p.kind == p.VAR_KEYWORD for p in params.values()):
+        return []
+    allowed = [p.name for p in params.values() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    usage = getattr(fn, "USAGE", "")
+    unknown = [k for k in kwargs if k not in allowed]
+    if unknown == ["root"] and usage:
+        raise ConfigError(f"dataset {name!r} has no root folder: {usage}")
+    if unknown:
+        raise ConfigError(f"dataset {name!r} has no option {', '.join(map(repr, unknown))} "
+                          f"(given with --data KEY=VALUE or --root); its options: {', '.join(allowed)}"
+                          + (f". {usage}" if usage else ""))
+    missing = [p.name for p in params.values() if p.default is p.empty and p.name not in kwargs
+               and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    if missing == ["root"]:
+        return missing
+    if missing:
+        raise ConfigError(f"dataset {name!r} needs {', '.join(missing)} (--data KEY=VALUE"
+                          + (", or --root for root" if "root" in missing else "") + ")"
+                          + (f". {usage}" if usage else ""))
+    return []
