@@ -14,6 +14,11 @@ Every ablation of the paper is a config value (use --set):
   ema_every=K (or "never")           ema_decay=lambda
   filters.scales=[1.5,1,0.75]        cache=true|false   teacher_input=full|crop
 
+The run ends by naming the checkpoint to use next and why. An --out that already holds a run
+is refused unless --resume (continue it; alone it reads the saved config, --set steps=N
+extends it) or --overwrite (start afresh). Ctrl-C names the last saved step and the command
+that resumes it.
+
 Examples:
   cststereo selftrain --init raft_stereo_tiny-synth --unlabelled folder --root my_pairs \\
       --out runs/cst --set steps=500 --threads 2
@@ -24,7 +29,7 @@ Examples:
 
 
 def add_arguments(p) -> None:
-    from cststereo.commands._common import add_runtime_args
+    from cststereo.commands._common import add_run_args, add_runtime_args
 
     p.add_argument("--preset", default=None, help="named recipe: tiny-target, paper")
     p.add_argument("--config", default=None, help="JSON file with a full SelfTrainConfig")
@@ -36,32 +41,42 @@ def add_arguments(p) -> None:
                    help="extra option of --unlabelled (e.g. scale=0.5); repeatable")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (dotted for nesting); repeatable")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+    add_run_args(p)
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     add_runtime_args(p)
 
 
 def run(args) -> int:
     import json
+    import sys
 
-    from cststereo.commands._common import setup_runtime
+    from cststereo.commands import _common as C
     from cststereo.config import from_dict, parse_overrides, replace, to_dict
     from cststereo.engine import selftrain as ST
+    from cststereo.engine.trainer import check_resume_config, saved_step
     from cststereo.errors import ConfigError
+    from cststereo.selftrain.ema import parse_every
 
-    setup_runtime(args)
+    C.setup_runtime(args)
     if args.preset and args.config:
         raise ConfigError("give at most one of --preset and --config")
+    alone = args.resume and not (args.preset or args.config or args.init or args.unlabelled)
     if args.config:
         with open(args.config) as fh:
             cfg = from_dict(ST.SelfTrainConfig, json.load(fh))
     elif args.preset:
         cfg = ST.get_preset(args.preset)
+    elif alone:  # --resume alone: the run's own config
+        cfg = C.resume_alone_config(ST.SelfTrainConfig, args.out)
     else:
         cfg = None
     overrides = parse_overrides(args.set)
-    overrides.setdefault("device", args.device)
+    if args.device_given:
+        overrides.setdefault("device", args.device)
+    elif not args.resume:
+        overrides.setdefault("device", args.device)
+    elif "device" not in overrides and C.saved_device(args.out):
+        overrides["device"] = C.saved_device(args.out)
     if args.init:
         overrides["init"] = args.init
     if args.unlabelled:
@@ -72,15 +87,74 @@ def run(args) -> int:
         if args.preset:  # the preset's validation set belongs to its own data
             overrides.setdefault("val_dataset", None)
             overrides.setdefault("val_every", 0)
+    elif args.data or args.root:
+        raise ConfigError("--data and --root describe --unlabelled DATASET; give --unlabelled too")
     if cfg is None:
         if "init" not in overrides or "datasets" not in overrides:
-            raise ConfigError("give --init CHECKPOINT and --unlabelled DATASET (or --preset / --config)")
+            raise ConfigError("give --init CHECKPOINT and --unlabelled DATASET (or --preset / --config, "
+                              "or --resume alone to continue the run in --out)")
         cfg = ST.SelfTrainConfig()
     cfg = replace(cfg, overrides)
+    C.check_device(cfg.device, option="device")
     if args.print_config:
         print(json.dumps(to_dict(cfg), indent=2))
         return 0
-    paths = ST.selftrain(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    created = C.check_run_out(args.out, resume=args.resume, overwrite=args.overwrite, command="selftrain")
+    if args.resume:
+        check_resume_config(args.out, to_dict(cfg))
+        step = saved_step(args.out)
+        if step >= cfg.steps:
+            print(C.finished_message("selftrain", args, step, cfg.steps))
+            print(recommendation(args.out, cfg))
+            return 0
+    every = parse_every(cfg.ema_every)
+    if every is not None and every > cfg.steps:
+        print(f"cststereo selftrain: warning: ema_every={every} exceeds steps={cfg.steps}: the teacher is "
+              "never updated and teacher.safetensors stays the --init model; lower it (e.g. --set "
+              f"ema_every={max(1, cfg.steps // 10)}) or write ema_every=never to mean it", file=sys.stderr)
+    progress = "lines" if args.no_progress else True
+    paths = C.guard_run(lambda: ST.selftrain(cfg, args.out, resume=args.resume, progress=progress),
+                        args, command="selftrain", created=created, total_steps=cfg.steps)
+    if not isinstance(paths, dict):  # interrupted: the exit code
+        return paths
     for k, v in paths.items():
         print(f"{k}: {v}")
+    print(recommendation(args.out, cfg))
     return 0
+
+
+def recommendation(out, cfg) -> str:
+    """One line naming the checkpoint of ``out`` to use next, and why."""
+    import json
+    from pathlib import Path
+
+    from cststereo.selftrain.ema import parse_every
+
+    out = Path(out)
+    every = parse_every(cfg.ema_every)
+    n_updates = 0 if every is None else cfg.steps // every
+    moved = 1 - cfg.ema_decay ** n_updates
+    teacher = ("the teacher never moved (it is the --init model)" if n_updates == 0 else
+               f"teacher.safetensors is the EMA teacher ({n_updates} updates, each {1 - cfg.ema_decay:g} of the "
+               f"way to the student: about {100 * moved:.0f} % of the way from the start)")
+    info_path = out / "best_student.json"
+    info = {}
+    if info_path.is_file() and (out / "best_student.safetensors").is_file():
+        try:
+            info = json.loads(info_path.read_text())
+        except ValueError:
+            info = {}
+    rule, step, value = info.get("select", "val"), info.get("step"), info.get("value")
+    if step is not None:
+        shown = f"{value:.4g}" if isinstance(value, (int, float)) else "?"
+        why = {"unsupervised": f"the lowest label-free consistency score ({shown}) on unlabelled images",
+               "val": f"the lowest validation EPE ({shown} px) on the labelled val_dataset",
+               "last": "the last step (select=last)"}.get(rule, f"select={rule}")
+        head = f"use: {out / 'best_student.safetensors'}: the student of step {step}, chosen by {why}"
+        if step == 0 and rule != "last":
+            head += "; it is the unchanged start (--init): no self-trained step scored better"
+        elif step == cfg.steps:
+            head += " (the last step)"
+        return f"{head}. student.safetensors is the last step; {teacher}."
+    return (f"use: {out / 'student.safetensors'}: the self-trained student of the last step (no checkpoint "
+            f"selection was saved); {teacher}.")

@@ -12,23 +12,25 @@ Presets:
 
 The run directory gets config.json, log.jsonl (and TensorBoard logs when installed),
 last.safetensors (self-describing checkpoint) and trainer_state.pt; --resume continues exactly.
+An --out that already holds a run is refused unless --resume (continue) or --overwrite (restart);
+--resume alone reads the saved config, and --resume --set steps=N extends the run.
 
 Examples:
   cststereo train --preset tiny-synth --out runs/tiny --threads 2
-  cststereo train --preset tiny-synth --out runs/tiny --set steps=500 --set lr=2e-4
-  cststereo train --preset tiny-synth --out runs/tiny --resume
+  cststereo train --preset tiny-synth --out runs/tiny500 --set steps=500 --set lr=2e-4
+  cststereo train --out runs/tiny --resume
+  cststereo train --out runs/tiny --resume --set steps=4000
 """
 
 
 def add_arguments(p) -> None:
-    from cststereo.commands._common import add_runtime_args
+    from cststereo.commands._common import add_run_args, add_runtime_args
 
     p.add_argument("--preset", default=None, help="named training recipe (see above)")
     p.add_argument("--config", default=None, help="JSON file with a full TrainConfig (instead of --preset)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                    help="override a config value, dotted for nesting (augment.crop=[96,192]); repeatable")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    add_run_args(p)
     p.add_argument("--amp", choices=["none", "bf16"], default=None, help="bf16 autocast (default from config)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     add_runtime_args(p)
@@ -37,23 +39,44 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import json
 
-    from cststereo.commands._common import setup_runtime
+    from cststereo.commands import _common as C
     from cststereo.config import parse_overrides, replace, to_dict
     from cststereo.engine import supervised as S
+    from cststereo.engine.trainer import check_resume_config, saved_step
     from cststereo.errors import ConfigError
 
-    setup_runtime(args)
-    if bool(args.preset) == bool(args.config):
-        raise ConfigError("give exactly one of --preset NAME or --config FILE")
-    cfg = S.get_preset(args.preset) if args.preset else S.config_from_json(args.config)
+    C.setup_runtime(args)
+    alone = args.resume and not (args.preset or args.config)
+    if not alone and bool(args.preset) == bool(args.config):
+        raise ConfigError("give exactly one of --preset NAME or --config FILE (or --resume alone to "
+                          "continue the run in --out)")
+    if alone:
+        cfg = C.resume_alone_config(S.TrainConfig, args.out)
+    else:
+        cfg = S.get_preset(args.preset) if args.preset else S.config_from_json(args.config)
     overrides = parse_overrides(args.set)
-    overrides.setdefault("device", args.device)
+    if args.device_given or not args.resume:
+        overrides.setdefault("device", args.device)
+    elif "device" not in overrides and C.saved_device(args.out):
+        overrides["device"] = C.saved_device(args.out)
     if args.amp:
         overrides["amp"] = args.amp
     cfg = replace(cfg, overrides)
+    C.check_device(cfg.device, option="device")
     if args.print_config:
         print(json.dumps(to_dict(cfg), indent=2))
         return 0
-    path = S.train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    created = C.check_run_out(args.out, resume=args.resume, overwrite=args.overwrite, command="train")
+    if args.resume:
+        check_resume_config(args.out, to_dict(cfg))
+        step = saved_step(args.out)
+        if step >= cfg.steps:
+            print(C.finished_message("train", args, step, cfg.steps))
+            return 0
+    progress = "lines" if args.no_progress else True
+    path = C.guard_run(lambda: S.train(cfg, args.out, resume=args.resume, progress=progress),
+                       args, command="train", created=created, total_steps=cfg.steps)
+    if isinstance(path, int):  # interrupted: the exit code
+        return path
     print(f"checkpoint: {path}")
     return 0

@@ -69,21 +69,52 @@ class JSONLLogger(Hook):
 
 
 class ProgressBar(Hook):
-    """A tqdm progress bar showing the latest loss (disabled when ``enabled`` is False)."""
+    """Progress of the run: a tqdm bar on a terminal, plain lines elsewhere.
 
-    def __init__(self, enabled: bool = True, desc: str = "train", keys: tuple[str, ...] = ("loss",)):
+    ``enabled``: True = a bar when stderr is a terminal, else a plain line every ``every`` steps
+    (no carriage returns in log files); ``"lines"`` = always plain lines (``--no-progress``);
+    False = nothing. ``every`` defaults to a twentieth of the run (at most 100 steps); the last
+    step always gets a line.
+    """
+
+    def __init__(self, enabled: bool | str = True, desc: str = "train", keys: tuple[str, ...] = ("loss",),
+                 every: int | None = None, stream=None):
         self.enabled = enabled
         self.desc = desc
         self.keys = keys
+        self.every = every
+        self.stream = stream
         self.bar = None
+        self.lines = False
+        self._t0 = self._step0 = None
+
+    def _out(self):
+        import sys
+
+        return self.stream if self.stream is not None else sys.stderr
 
     def on_start(self, trainer) -> None:
+        if not self.enabled:
+            return
+        out = self._out()
+        self.lines = self.enabled == "lines" or not (hasattr(out, "isatty") and out.isatty())
+        if self.lines:
+            import time
+
+            if self.every is None:
+                self.every = min(100, max(1, trainer.total_steps // 20))
+            self._t0, self._step0 = time.perf_counter(), trainer.step
+            return
         from tqdm.auto import tqdm
 
-        self.bar = tqdm(total=trainer.total_steps, initial=trainer.step, desc=self.desc,
-                        disable=not self.enabled, dynamic_ncols=True)
+        self.bar = tqdm(total=trainer.total_steps, initial=trainer.step, desc=self.desc, file=out,
+                        dynamic_ncols=True)
 
     def after_step(self, trainer, step: int, logs: dict[str, float]) -> None:
+        if self.lines:
+            if step % self.every == 0 or step == trainer.total_steps:
+                self._line(trainer, step, logs)
+            return
         if self.bar is None:
             return
         self.bar.update(1)
@@ -91,9 +122,30 @@ class ProgressBar(Hook):
         if shown:
             self.bar.set_postfix(shown, refresh=False)
 
+    def _line(self, trainer, step: int, logs: dict[str, float]) -> None:
+        import time
+
+        total = trainer.total_steps
+        parts = [f"{self.desc} step {step}/{total} ({100 * step / max(total, 1):.0f} %)"]
+        parts += [f"{k} {logs[k]:.4g}" for k in self.keys if k in logs]
+        done = step - self._step0
+        if done > 0:
+            per = (time.perf_counter() - self._t0) / done
+            left = per * (total - step)
+            parts.append(f"{per:.2f} s/step, {_duration(left)} left" if step < total else f"{per:.2f} s/step")
+        print(", ".join(parts), file=self._out(), flush=True)
+
     def on_end(self, trainer) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 class EveryN(Hook):

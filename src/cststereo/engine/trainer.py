@@ -97,7 +97,23 @@ class Trainer:
     def load_state_dict(self, state: dict) -> None:
         self.step = int(state["step"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
+        sched = dict(state["scheduler"])
+        stretched = "total_steps" in sched and getattr(self.scheduler, "total_steps", None) not in (
+            None, sched["total_steps"]) and self.scheduler.total_steps >= int(sched.get("last_epoch", 0))
+        if stretched:  # a resume with more (or fewer) steps: the schedule of the new total, same position
+            for key in ("total_steps", "_schedule_phases"):
+                if key in sched:
+                    sched[key] = getattr(self.scheduler, key)
+        self.scheduler.load_state_dict(sched)
+        if stretched:
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                lrs = self.scheduler.get_lr()
+            for group, lr in zip(self.optimizer.param_groups, lrs):
+                group["lr"] = lr
+            self.scheduler._last_lr = list(lrs)
         for k, v in state.get("extra", {}).items():
             if k not in self.extra_state:
                 raise CSTStereoError(f"resume state has {k!r} that this run does not use")
@@ -123,11 +139,96 @@ def load_trainer_state(path: str | os.PathLike) -> dict:
                              "resume from an earlier run directory or start afresh") from None
 
 
+# Files a training run writes into its directory (``--overwrite`` removes them, every top-level
+# ``*.safetensors`` too); a directory holding any of RUN_MARKERS holds a run.
+RUN_MARKERS = ("config.json", "trainer_state.pt", "log.jsonl")
+RUN_FILES = RUN_MARKERS + ("best_student.json",)
+# Config keys a resume may change: the length of the run and where it runs.
+RESUME_MAY_CHANGE = ("steps", "device")
+
+
+def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two (nested) config dicts, sorted."""
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key, "<absent>"), b.get(key, "<absent>")
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_diff(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            out.append(prefix + key)
+    return out
+
+
+def holds_run(out: Path) -> bool:
+    """True when ``out`` holds the files of a training run (config, log or trainer state)."""
+    out = Path(out)
+    return out.is_dir() and any((out / name).exists() for name in RUN_MARKERS)
+
+
+def saved_step(out: Path) -> int | None:
+    """The step of the trainer state saved in ``out`` (None when there is none)."""
+    path = Path(out) / "trainer_state.pt"
+    if not path.exists():
+        return None
+    return int(load_trainer_state(path)["step"])
+
+
+def clear_run_dir(out: Path) -> list[str]:
+    """Remove the files of a run from ``out`` (config, log, trainer state, checkpoints, TensorBoard
+    logs); other files are kept. Returns the names removed."""
+    import shutil
+
+    out = Path(out)
+    removed = []
+    if not out.is_dir():
+        return removed
+    for p in sorted(out.iterdir()):
+        run_file = p.name in RUN_FILES or p.suffix == ".safetensors" or p.name.startswith(".trainer_state.pt.tmp")
+        if p.is_file() and run_file:
+            p.unlink()
+            removed.append(p.name)
+        elif p.is_dir() and p.name == "tensorboard":
+            shutil.rmtree(p)
+            removed.append(p.name)
+    return removed
+
+
+def check_resume_config(out: Path, cfg_dict: dict) -> dict:
+    """Compare ``cfg_dict`` with the config saved in ``out``; returns the saved one.
+
+    Only ``steps`` (to extend or shorten the run) and ``device`` may differ; any other difference
+    is refused with the keys that differ, since the run would not continue exactly.
+    """
+    import json
+
+    path = Path(out) / "config.json"
+    if not path.exists():
+        raise ConfigError(f"--resume: no config.json in {out}; run without --resume to start")
+    saved = json.loads(path.read_text())
+    keys = [k for k in config_diff(saved, cfg_dict) if k not in RESUME_MAY_CHANGE]
+    if keys:
+        shown = ", ".join(f"{k} ({_lookup(saved, k)!r} saved, {_lookup(cfg_dict, k)!r} now)" for k in keys[:6])
+        more = f" and {len(keys) - 6} more" if len(keys) > 6 else ""
+        raise ConfigError(f"--resume: the config differs from the one saved in {path} in {shown}{more}; "
+                          "only steps and device may change on a resume (give --resume without other "
+                          "options to continue with the saved config)")
+    return saved
+
+
+def _lookup(d: dict, dotted: str):
+    for part in dotted.split("."):
+        if not isinstance(d, dict) or part not in d:
+            return "<absent>"
+        d = d[part]
+    return d
+
+
 def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool) -> Path:
     """Check (resume) or write (fresh run) ``out/config.json``; returns the trainer-state path.
 
-    A resume needs the saved trainer state and the very same config: anything else would not
-    continue the run exactly, so it is refused with what to do.
+    A resume needs the saved trainer state and the same config, except ``steps`` (a run may be
+    extended) and ``device``; anything else would not continue the run exactly, so it is refused
+    naming the keys that differ. The config of a resume is saved again (its steps may be new).
     """
     import json
 
@@ -135,10 +236,8 @@ def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool) -> Path:
     if resume:
         if not state_path.exists():
             raise ConfigError(f"--resume: no trainer state in {out}; run without --resume to start")
-        if json.loads((out / "config.json").read_text()) != cfg_dict:
-            raise ConfigError(f"--resume: the config differs from the one saved in {out}/config.json")
-    else:
-        (out / "config.json").write_text(json.dumps(cfg_dict, indent=2))
+        check_resume_config(out, cfg_dict)
+    (out / "config.json").write_text(json.dumps(cfg_dict, indent=2))
     return state_path
 
 

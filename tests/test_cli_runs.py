@@ -1,0 +1,214 @@
+"""Runs that cannot be lost (refusal to overwrite, resume alone, extending steps, Ctrl-C, failed
+runs) and runs that say what to use next (checkpoint advice, EMA warning, plain progress lines)."""
+import io as _io
+import json
+import shlex
+
+import pytest
+import torch
+
+from cststereo.cli import main
+from cststereo.config import to_dict
+from cststereo.engine.batches import DatasetSpec
+from cststereo.engine.hooks import ProgressBar
+from cststereo.engine.supervised import AugmentConfig, TrainConfig
+from cststereo.engine.trainer import Trainer, make_optimizer
+from cststereo.models import create_model, read_checkpoint_metadata, save_checkpoint
+
+
+@pytest.fixture(scope="module")
+def init_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "init.safetensors"
+    save_checkpoint(path, create_model("raft_stereo_tiny"), step=0)
+    return str(path)
+
+
+def _selftrain(init, out, *extra):
+    return ["selftrain", "--init", init, "--unlabelled", "synthetic", "--data", "preset=target_blur",
+            "--data", "n=2", "--data", "size=[48,80]", "--out", str(out), "--no-progress",
+            "--set", "steps=2", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=1",
+            "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=2", "--set", "log_every=1",
+            *extra]
+
+
+def _rows(out):
+    return [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+
+
+def test_selftrain_refuses_an_out_with_a_run_resumes_alone_and_extends(init_ckpt, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(_selftrain(init_ckpt, out)) == 0
+    first = capsys.readouterr()
+    assert "selftrain step 2/2" in first.err and "\r" not in first.err  # --no-progress: plain lines
+    advice = [x for x in first.out.splitlines() if x.startswith("use: ")]
+    assert len(advice) == 1 and advice[0].startswith(f"use: {out}")
+    assert " chosen by " in advice[0] or "no checkpoint selection" in advice[0]
+    log_before = (out / "log.jsonl").read_text()
+
+    # the same command again: refused, nothing touched
+    assert main(_selftrain(init_ckpt, out)) == 1
+    err = capsys.readouterr().err
+    assert "already holds a run saved at step 2" in err and "--resume" in err and "--overwrite" in err
+    assert (out / "log.jsonl").read_text() == log_before
+
+    # --resume alone reads the saved config; the run is finished and says so
+    assert main(["selftrain", "--out", str(out), "--resume"]) == 0
+    said = capsys.readouterr().out
+    assert "is finished (step 2 of steps=2)" in said and "--set steps=N" in said
+    assert (out / "log.jsonl").read_text() == log_before
+
+    # a resume whose config differs names the keys; steps may be extended
+    assert main(["selftrain", "--out", str(out), "--resume", "--set", "lr=0.5", "--set", "crop=[32,48]"]) == 1
+    err = capsys.readouterr().err
+    assert "crop ([32, 64] saved, [32, 48] now)" in err and "lr (0.0001 saved, 0.5 now)" in err
+    assert main(["selftrain", "--out", str(out), "--resume", "--set", "steps=4"]) == 0
+    capsys.readouterr()
+    assert read_checkpoint_metadata(out / "student.safetensors")["step"] == 4
+    assert json.loads((out / "config.json").read_text())["steps"] == 4
+    assert [r["step"] for r in _rows(out) if "loss" in r] == [1, 2, 3, 4]
+
+    # --overwrite starts afresh: the old log is gone, not appended to
+    assert main(_selftrain(init_ckpt, out, "--overwrite")) == 0
+    capsys.readouterr()
+    assert [r["step"] for r in _rows(out) if "loss" in r] == [1, 2]
+    assert read_checkpoint_metadata(out / "student.safetensors")["step"] == 2
+
+
+def test_ctrl_c_names_the_last_saved_step_and_the_resume_command(init_ckpt, tmp_path, capsys, monkeypatch):
+    from cststereo.engine import selftrain as ST
+
+    real = ST.selftrain
+
+    def interrupted(cfg, out_dir, **kw):  # the run is stopped by Ctrl-C after its step-2 checkpoint
+        real(cfg, out_dir, stop_after=2, **kw)
+        raise KeyboardInterrupt
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(ST, "selftrain", interrupted)
+    assert main(_selftrain(init_ckpt, out, "--set", "steps=4", "--threads", "1")) == 130
+    err = capsys.readouterr().err
+    assert "last saved step is 2 of 4" in err
+    cmd = err.split("continue with: ")[1].strip()
+    assert cmd == f"cststereo selftrain --out {shlex.quote(str(out))} --resume --threads 1"
+    monkeypatch.setattr(ST, "selftrain", real)
+    assert main(shlex.split(cmd)[1:]) == 0  # the printed command works as written
+    assert read_checkpoint_metadata(out / "student.safetensors")["step"] == 4
+
+
+def test_interrupted_or_failed_run_leaves_no_empty_out(init_ckpt, tmp_path, capsys, monkeypatch):
+    from cststereo.engine import selftrain as ST
+
+    def ctrl_c(self, step):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ST.SelfTrainStep, "__call__", ctrl_c)
+    out = tmp_path / "run"
+    assert main(_selftrain(init_ckpt, out)) == 130
+    assert "nothing was saved" in capsys.readouterr().err
+    assert not out.exists()
+    monkeypatch.undo()
+    # a run that fails (here: its dataset root does not exist) leaves no folder behind
+    bad = tmp_path / "bad"
+    rc = main(["selftrain", "--init", init_ckpt, "--unlabelled", "folder", "--root", str(tmp_path / "nope"),
+               "--out", str(bad)])
+    assert rc == 1 and "nope" in capsys.readouterr().err
+    assert not bad.exists()
+    # an --out the user made beforehand is kept, emptied of the failed run's files
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    rc = main(["selftrain", "--init", init_ckpt, "--unlabelled", "folder", "--root", str(tmp_path / "nope"),
+               "--out", str(mine)])
+    assert rc == 1 and sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+
+
+def test_ema_every_beyond_steps_warns_and_device_in_config_is_checked(init_ckpt, tmp_path, capsys):
+    rc = main(_selftrain(init_ckpt, tmp_path / "r", "--set", "ema_every=5", "--print-config"))
+    assert rc == 0  # --print-config does not warn or touch --out
+    capsys.readouterr()
+    assert main(_selftrain(init_ckpt, tmp_path / "r", "--set", "ema_every=5")) == 0
+    captured = capsys.readouterr()
+    assert "warning: ema_every=5 exceeds steps=2" in captured.err
+    assert "the teacher never moved" in captured.out
+    rc = main(_selftrain(init_ckpt, tmp_path / "s", "--set", "device=gpu"))
+    err = capsys.readouterr().err
+    assert rc == 1 and "device gpu: unknown device" in err and not (tmp_path / "s").exists()
+
+
+def test_recommendation_explains_the_choice(tmp_path):
+    from cststereo.commands.selftrain import recommendation
+    from cststereo.engine.selftrain import SelfTrainConfig
+
+    cfg = SelfTrainConfig(steps=100, ema_every=10, ema_decay=0.9)
+    line = recommendation(tmp_path, cfg)
+    assert line.startswith(f"use: {tmp_path / 'student.safetensors'}") and "10 updates" in line
+    (tmp_path / "best_student.safetensors").write_bytes(b"x")
+    (tmp_path / "best_student.json").write_text(json.dumps({"value": 1.25, "step": 0, "select": "val"}))
+    line = recommendation(tmp_path, cfg)
+    assert "best_student.safetensors: the student of step 0" in line and "validation EPE (1.25 px)" in line
+    assert "unchanged start" in line
+    (tmp_path / "best_student.json").write_text(json.dumps({"value": 0.3, "step": 60, "select": "unsupervised"}))
+    line = recommendation(tmp_path, cfg)
+    assert "step 60" in line and "label-free" in line and "unchanged" not in line
+
+
+def _train_cfg(tmp_path, steps=2):
+    cfg = TrainConfig(model="raft_stereo_tiny",
+                      datasets=(DatasetSpec("synthetic", {"preset": "source", "n": 4, "size": [48, 96]}),),
+                      batch_size=1, steps=steps, train_iters=1, save_every=1, log_every=1,
+                      augment=AugmentConfig(crop=(32, 64), min_log2_scale=0.0, max_log2_scale=0.0))
+    path = tmp_path / "train.json"
+    path.write_text(json.dumps(to_dict(cfg)))
+    return str(path)
+
+
+def test_train_refuses_resumes_alone_and_extends_the_schedule(tmp_path, capsys):
+    out = tmp_path / "t"
+    conf = _train_cfg(tmp_path)
+    assert main(["train", "--config", conf, "--out", str(out), "--no-progress"]) == 0
+    assert "train step 2/2" in capsys.readouterr().err
+    assert main(["train", "--config", conf, "--out", str(out)]) == 1
+    assert "already holds a run saved at step 2" in capsys.readouterr().err
+    assert main(["train", "--out", str(out), "--resume"]) == 0
+    assert "is finished" in capsys.readouterr().out
+    assert main(["train", "--out", str(out), "--resume", "--set", "steps=3", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert read_checkpoint_metadata(out / "last.safetensors")["step"] == 3
+    lrs = [r["lr"] for r in _rows(out) if "lr" in r]
+    assert len(lrs) == 3 and lrs[2] > 0  # the one-cycle schedule of the new total, not a crash past the old one
+    assert main(["train", "--out", str(out), "--resume", "--set", "lr=1"]) == 1
+    assert "lr (" in capsys.readouterr().err
+
+
+def test_resume_with_more_steps_stretches_the_schedule():
+    model = torch.nn.Linear(2, 1)
+    opt, sched = make_optimizer(model.parameters(), lr=1.0, weight_decay=0.0, total_steps=10, pct_start=0.1)
+    fn = lambda step: ((model(torch.ones(1, 2)) ** 2).sum(), {})  # noqa: E731
+    tr = Trainer(model, opt, sched, fn, total_steps=10)
+    tr.fit()
+    state = tr.state_dict()
+    opt2, sched2 = make_optimizer(model.parameters(), lr=1.0, weight_decay=0.0, total_steps=1000, pct_start=0.1)
+    tr2 = Trainer(model, opt2, sched2, fn, total_steps=1000)
+    tr2.load_state_dict(state)
+    assert tr2.step == 10 and sched2.total_steps == 1100
+    ref_opt, ref = make_optimizer(torch.nn.Linear(2, 1).parameters(), lr=1.0, weight_decay=0.0,
+                                  total_steps=1000, pct_start=0.1)
+    for _ in range(10):
+        ref_opt.step()
+        ref.step()
+    assert opt2.param_groups[0]["lr"] == pytest.approx(ref.get_last_lr()[0])
+
+
+def test_progress_lines_without_a_terminal():
+    model = torch.nn.Linear(2, 1)
+    opt, sched = make_optimizer(model.parameters(), lr=1e-3, weight_decay=0.0, total_steps=5)
+    fn = lambda step: ((model(torch.ones(1, 2)) ** 2).sum(), {})  # noqa: E731
+    for enabled, expect in (("lines", [2, 4, 5]), (True, [2, 4, 5]), (False, [])):
+        stream = _io.StringIO()  # not a terminal: a bar would be carriage returns
+        Trainer(model, opt, sched, fn, total_steps=5,
+                hooks=[ProgressBar(enabled, desc="t", every=2, stream=stream)]).fit()
+        text = stream.getvalue()
+        assert "\r" not in text
+        assert [int(x.split()[2].split("/")[0]) for x in text.splitlines()] == expect
+        opt, sched = make_optimizer(model.parameters(), lr=1e-3, weight_decay=0.0, total_steps=5)
