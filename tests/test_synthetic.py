@@ -34,7 +34,7 @@ def warp_errors(left, right, disp, nocc, shift=3.0):
     return e0[nocc].mean(), e3[ok].mean()
 
 
-@pytest.mark.parametrize("preset", ["source", "target_weak", "target_blur", "target_slant",
+@pytest.mark.parametrize("preset", ["source", "source_wide", "target_weak", "target_blur", "target_slant",
                                     "target_real"])
 def test_warp_small_at_gt_disparity_clean(preset):
     for seed in (0, 1):
@@ -134,7 +134,8 @@ def _brute_visible(scene, u, y, view):
     return best_l, best_d
 
 
-@pytest.mark.parametrize("preset,seed", [("source", 4), ("target_slant", 5), ("target_blur", 6)])
+@pytest.mark.parametrize("preset,seed", [("source", 4), ("target_slant", 5), ("target_blur", 6),
+                                         ("source_wide", 7)])
 def test_visibility_and_nocc_match_brute_force(preset, seed):
     H, W = 14, 40
     scene = S.sample_scene(preset, H, W, np.random.default_rng(seed))
@@ -276,3 +277,30 @@ def test_cli_synth(tmp_path, capsys):
     assert "HEIGHTxWIDTH" in capsys.readouterr().err
     assert cli_main(["synth", "--out", str(tmp_path / "x"), "--preset", "foo"]) == 1
     assert "known presets" in capsys.readouterr().err
+
+
+def test_source_wide_covers_real_disparity_ranges_and_thin_structures():
+    p = S.PRESETS["source_wide"]
+    # up to a third of the width, at every width (the range scales with the image)
+    for width in (192, 256, 448):
+        lo, hi = p.disp_range_at(width)
+        assert abs(hi / width - 85 / 256) < 1e-9 and lo < 0.01 * width
+    rng = np.random.default_rng(0)
+    maxima, thin, kinds = [], 0, set()
+    for _ in range(30):
+        scene = S.sample_scene(p, 128, 256, rng)
+        for layer in scene.layers[1:]:
+            kinds.add(layer.texture[0])
+            x0, x1, y0, y1 = layer.bbox
+            if layer.shape[0] == "polygon" and len(layer.shape[1]["vx"]) == 4:
+                # a bar: its area (shoelace) over its longest side is its width in px
+                vx, vy = layer.shape[1]["vx"], layer.shape[1]["vy"]
+                area = 0.5 * abs(np.dot(vx, np.roll(vy, 1)) - np.dot(vy, np.roll(vx, 1)))
+                side = max(np.hypot(vx[k] - vx[k - 1], vy[k] - vy[k - 1]) for k in range(4))
+                thin += area / side <= 6.0
+        maxima.append(S.render_scene(scene, degrade=False)["disp"].max())
+    assert max(maxima) > 0.28 * 256 and np.median(maxima) > 0.15 * 256
+    assert thin >= 5
+    assert {"flat", "photo", "ramp", "stripes"} <= kinds
+    # objects are drawn near the layer below more often than far in front (near_power = 2)
+    assert p.near_power == 2.0 and S.PRESETS["source"].near_power == 1.0

@@ -8,6 +8,7 @@ joint augmentation (rescale, crop, colour jitter, right-view eraser), mixtures o
 
 Presets:
   tiny-synth   raft_stereo_tiny on the synthetic 'source' domain, on CPU (the shipped model)
+  tiny-wide    fine-tunes tiny-synth on the wide real-like 'source_wide' domain (raft_stereo_tiny-wide)
   sceneflow    raft_stereo on SceneFlow clean+final passes (the authors' recipe, needs a GPU)
 
 The run directory gets config.json, log.jsonl (and TensorBoard logs when installed),

@@ -42,7 +42,7 @@ from cststereo.data.registry import register_dataset
 from cststereo.errors import ConfigError, InputError
 from cststereo.types import StereoSample
 
-SHAPES = ("ellipse", "polygon", "blob")
+SHAPES = ("ellipse", "polygon", "blob", "thin")
 TEXTURES = ("noise", "photo", "stripes", "checks", "ramp", "flat")
 # Photos bundled with scikit-image. The Motorcycle pair is the evaluation target: never a texture.
 PHOTO_NAMES = ("astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry",
@@ -75,6 +75,7 @@ class SynthPreset:
     object_radius: tuple[float, float] = (0.08, 0.45)  # fraction of the image height, log-uniform
     shape_weights: tuple[tuple[str, float], ...] = (("ellipse", 1.0), ("polygon", 1.0), ("blob", 1.0))
     slant: float = 0.08                  # max |b|, |c| of the objects
+    near_power: float = 1.0              # object disparity d_under + (hi - d_under) * U**p (1: uniform)
     texture_weights: tuple[tuple[str, float], ...] = (
         ("noise", 0.35), ("photo", 0.35), ("stripes", 0.12), ("checks", 0.08), ("ramp", 0.1))
     contrast: tuple[float, float] = (0.6, 1.2)   # texture amplitude (1 = full range)
@@ -116,6 +117,8 @@ class SynthPreset:
         for key in ("slant", "bg_slant"):
             if not 0 <= getattr(self, key) <= MAX_SLANT:
                 raise ConfigError(f"SynthPreset {self.name!r}: {key} must be in [0, {MAX_SLANT}]")
+        if self.near_power <= 0:
+            raise ConfigError(f"SynthPreset {self.name!r}: near_power must be > 0")
         if self.ref_width <= 0:
             raise ConfigError(f"SynthPreset {self.name!r}: ref_width must be positive")
 
@@ -134,6 +137,21 @@ PRESETS: dict[str, SynthPreset] = {
         SynthPreset(
             name="source",
             description="clean, rich texture (noise, photos, stripes); disparity 1..40 px",
+        ),
+        SynthPreset(
+            name="source_wide",
+            description="real-like source: disparity 1..85 px at 256 px width (a third of the "
+                        "width, scaling with the width), thin bars, textureless and repetitive "
+                        "regions, photo textures, mild noise/blur and left/right exposure changes",
+            disp_range=(1.0, 85.0), width_power=1.0, bg_disp_frac=0.5, bg_slant=0.1,
+            n_objects=(4, 16), object_radius=(0.06, 0.5),
+            shape_weights=(("ellipse", 1.0), ("polygon", 1.0), ("blob", 1.0), ("thin", 0.6)),
+            slant=0.2, near_power=2.0,
+            texture_weights=(("photo", 0.45), ("noise", 0.2), ("stripes", 0.08), ("checks", 0.05),
+                             ("ramp", 0.12), ("flat", 0.1)),
+            contrast=(0.25, 1.2), detail=(0.0, 0.15), noise_sigma=(0.0, 2.5), blur_sigma=(0.0, 0.8),
+            gamma=(0.8, 1.25), color_shift=0.1, lr_gain=0.12, lr_gamma=0.1, lr_vignette=0.15,
+            lr_light=0.06,
         ),
         SynthPreset(
             name="target_weak",
@@ -359,6 +377,15 @@ def _sample_shape(rng, kind, cx, cy, r):
         vx, vy = rad * np.cos(ang), sy * rad * np.sin(ang)
         params = {"cx": cx, "cy": cy, "vx": vx, "vy": vy}
         return (kind, params), (cx + vx.min(), cx + vx.max(), cy + vy.min(), cy + vy.max())
+    if kind == "thin":  # a thin bar (pole, wire, chair leg): a rotated rectangle 1.5..6 px wide
+        half_len = r * rng.uniform(0.6, 1.6)
+        half_wid = rng.uniform(0.75, 3.0)
+        th = rng.uniform(0, np.pi)
+        cs, sn = np.cos(th), np.sin(th)
+        lx, ly = np.array([-1, 1, 1, -1]) * half_len, np.array([-1, -1, 1, 1]) * half_wid
+        vx, vy = cs * lx - sn * ly, sn * lx + cs * ly
+        params = {"cx": cx, "cy": cy, "vx": vx, "vy": vy}
+        return ("polygon", params), (cx + vx.min(), cx + vx.max(), cy + vy.min(), cy + vy.max())
     ks = np.array([2, 3, 4, 5])
     amp = rng.uniform(0, 1, 4) * np.array([0.25, 0.18, 0.12, 0.08])
     params = {"cx": cx, "cy": cy, "r0": r, "k": ks, "amp": amp, "phase": rng.uniform(0, 2 * np.pi, 4)}
@@ -519,7 +546,11 @@ def sample_scene(preset: str | SynthPreset, height: int, width: int,
         r = float(np.exp(rng.uniform(*np.log(preset.object_radius)))) * height
         shape, bbox = _sample_shape(rng, _choice(rng, preset.shape_weights), cx, cy, r)
         d_under = layers[0].disparity(cx, cy)
-        d0 = rng.uniform(min(d_under, hi), hi)
+        if preset.near_power == 1.0:
+            d0 = rng.uniform(min(d_under, hi), hi)
+        else:  # skewed towards the layer below: most objects are near it, a few far in front
+            base = min(d_under, hi)
+            d0 = base + (hi - base) * rng.uniform() ** preset.near_power
         ob, oc = rng.uniform(-preset.slant, preset.slant, 2) if preset.slant > 0 else (0.0, 0.0)
         ob, oc = _clip_slant(ob, oc, d0, (bbox[1] - bbox[0]) / 2, (bbox[3] - bbox[2]) / 2, lo, hi)
         bcx, bcy = (bbox[0] + bbox[1]) / 2, (bbox[2] + bbox[3]) / 2

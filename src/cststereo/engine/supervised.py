@@ -84,6 +84,22 @@ PRESETS: dict[str, TrainConfig] = {
                               stretch_prob=0.5, max_stretch=0.1),
         save_every=250, log_every=10, num_workers=1, ema_decay=0.998,
     ),
+    # Fine-tunes the tiny-synth model on the wider, real-like source domain (disparity up to a
+    # third of the width, thin bars, textureless regions, exposure changes) mixed with the
+    # original source domain against forgetting: the recipe of raft_stereo_tiny-wide.
+    "tiny-wide": TrainConfig(
+        model="raft_stereo_tiny",
+        init="raft_stereo_tiny-synth",
+        datasets=(DatasetSpec("synthetic", {"preset": "source_wide", "n": 1_000_000, "size": [128, 256]}, 0.75),
+                  DatasetSpec("synthetic", {"preset": "source", "n": 1_000_000, "size": [128, 256],
+                                            "seed": 1}, 0.25)),
+        val_dataset=DatasetSpec("synthetic", {"preset": "source_wide", "n": 32, "size": [128, 256], "seed": 999}),
+        val_every=250,
+        batch_size=4, steps=3500, lr=2e-4, weight_decay=1e-5, pct_start=0.05, train_iters=8,
+        augment=AugmentConfig(crop=(112, 224), min_log2_scale=-0.2, max_log2_scale=0.2,
+                              stretch_prob=0.5, max_stretch=0.1),
+        save_every=250, log_every=10, num_workers=1, ema_decay=0.998,
+    ),
 }
 
 
