@@ -17,6 +17,8 @@ root that does not match the layout raises :class:`FileFormatError` showing the 
 """
 from __future__ import annotations
 
+import json
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -644,17 +646,21 @@ class FolderDataset(PairListDataset):
 
     When ``disp/`` exists every left image needs a disparity (same for ``nocc/``).
     ``disp_scale``: divisor for 16-bit PNG disparity (default 256, KITTI convention).
+    ``split``: keep only the stems listed under that key of ``root/splits.json``
+    (``{"train": [stems], "test": [stems]}``), in the listed order.
     """
 
     LAYOUT = _FOLDER_LAYOUT
 
     def __init__(self, root, *, disp_scale: float | None = None, labels: bool = True, limit: int | None = None,
-                 scale: float = 1.0):
+                 scale: float = 1.0, split: str | None = None):
         base = _root(root, "folder", self.LAYOUT)
         for sub in ("left", "right"):
             if not (base / sub).is_dir():
                 raise FileFormatError(f"folder: {base / sub} not found; expected layout:\n{self.LAYOUT}")
         lefts, rights = _by_stem(base / "left", IMAGE_SUFFIXES), _by_stem(base / "right", IMAGE_SUFFIXES)
+        if split is not None:
+            lefts = self._select_split(base, split, lefts)
         disps = _by_stem(base / "disp", DISP_SUFFIXES) if labels and (base / "disp").is_dir() else None
         noccs = _by_stem(base / "nocc", (".png",)) if disps is not None and (base / "nocc").is_dir() else None
         files = []
@@ -669,6 +675,25 @@ class FolderDataset(PairListDataset):
             files.append(PairFiles(name, left, right, disp=disp, disp_scale=disp_scale, nocc_mask=nocc))
         _nonempty(files, "folder", base, self.LAYOUT)
         super().__init__(files, dataset="folder", labels=labels, limit=limit, scale=scale)
+
+    @staticmethod
+    def _select_split(base: Path, split: str, lefts: dict[str, Path]) -> dict[str, Path]:
+        path = base / "splits.json"
+        if not path.is_file():
+            raise FileFormatError(f"folder: split={split!r} needs {path} "
+                                  '({"train": [stems], "test": [stems]}); it does not exist')
+        try:
+            splits = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise FileFormatError(f"folder: {path} is not valid JSON ({exc})") from None
+        if not isinstance(splits, dict) or split not in splits or not isinstance(splits[split], list):
+            known = ", ".join(sorted(splits)) if isinstance(splits, dict) else "none"
+            raise FileFormatError(f"folder: split {split!r} is not in {path}; splits there: {known}")
+        missing = [s for s in splits[split] if s not in lefts]
+        if missing:
+            raise FileFormatError(f"folder: {path} lists {', '.join(missing[:5])} under {split!r} but "
+                                  f"{base / 'left'} has no such image")
+        return {stem: lefts[stem] for stem in splits[split]}
 
     @staticmethod
     def _label(found: dict[str, Path] | None, stems: tuple[str, ...], left: Path, folder: Path) -> Path | None:

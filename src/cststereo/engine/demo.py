@@ -139,7 +139,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
         init=str(resolve_checkpoint(cfg.checkpoint)),
         datasets=(DatasetSpec(real_spec.name, real_spec.kwargs, cfg.real_weight),
                   DatasetSpec(train_spec.name, train_spec.kwargs, 1.0 - cfg.real_weight)),
-        val_dataset=test_spec, val_every=cfg.val_every, select_best=True, batch_size=cfg.batch_size,
+        val_dataset=test_spec, val_every=cfg.val_every, select="val", batch_size=cfg.batch_size,
         crop=cfg.crop, steps=cfg.steps, lr=cfg.lr, filters=filt, ema_every=cfg.ema_every,
         ema_decay=cfg.ema_decay, seed=cfg.seed, save_every=cfg.val_every, log_every=5, device=cfg.device)
     run_dir = out / "selftrain"

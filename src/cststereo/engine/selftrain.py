@@ -42,7 +42,12 @@ class SelfTrainConfig:
     val_dataset: DatasetSpec | None = None
     val_every: int = 0
     val_iters: int | None = None
-    select_best: bool = False
+    # which student the run recommends (best_student.safetensors): "unsupervised" (lowest label-free
+    # score on select_images of the unlabelled images, selftrain/selection.py), "val" (lowest EPE on
+    # val_dataset) or "last"; checked every select_every steps (0: val_every, else save_every)
+    select: Literal["unsupervised", "val", "last"] = "unsupervised"
+    select_images: int = 8
+    select_every: int = 0
     batch_size: int = 4
     crop: tuple[int, int] = (96, 192)
     steps: int = 1000
@@ -71,6 +76,18 @@ class SelfTrainConfig:
             raise ConfigError("labelled_per_batch cannot exceed batch_size")
         if self.labelled_per_batch and not self.labelled:
             raise ConfigError("labelled_per_batch > 0 needs labelled datasets")
+        if self.select == "val" and (self.val_dataset is None or not self.val_every):
+            raise ConfigError("select=val needs a labelled val_dataset and val_every > 0; use "
+                              "select=unsupervised (label-free) or select=last")
+        if self.select == "unsupervised" and self.select_images < 1:
+            raise ConfigError(f"select_images must be >= 1, got {self.select_images}")
+        if self.select_every < 0:
+            raise ConfigError(f"select_every must be >= 0, got {self.select_every}")
+
+    @property
+    def select_interval(self) -> int:
+        """Steps between two selection checks."""
+        return self.select_every or self.val_every or self.save_every
 
 
 class PseudoLabeller:
@@ -100,6 +117,30 @@ class PseudoLabeller:
         if self.cache_enabled:
             self._cache[full_key] = maps
         return maps
+
+
+_warned_small: set[str] = set()
+
+
+def _cover_crop(sample, crop: tuple[int, int]):
+    """An image smaller than the crop is enlarged (aspect kept, disparity scaled) until it covers it."""
+    h, w = sample.size
+    ch, cw = crop
+    if h >= ch and w >= cw:
+        return sample
+    from cststereo.data.datasets import rescale_sample
+
+    s = max(ch / h, cw / w)
+    while round(h * s) < ch or round(w * s) < cw:
+        s *= 1.001
+    name = sample.name or "?"
+    if name not in _warned_small:
+        _warned_small.add(name)
+        import warnings
+
+        warnings.warn(f"image {name} is {h}x{w}, smaller than the crop {ch}x{cw}: enlarged by {s:.3f} "
+                      "for self-training (lower `crop` to avoid this)", stacklevel=3)
+    return rescale_sample(sample, s)
 
 
 def _crop_box(h: int, w: int, crop: tuple[int, int], g: torch.Generator, name: str) -> tuple[int, int]:
@@ -135,6 +176,7 @@ class SelfTrainStep:
         sample = pool.datasets[d][i]
         if kind == "u" and sample.disp is not None:
             raise InputError(f"unlabelled dataset {d} returned labels for {sample.name}: build it with labels=False")
+        sample = _cover_crop(sample, self.cfg.crop)
         h, w = sample.size
         y, x = _crop_box(h, w, self.cfg.crop, g, sample.name or str(i))
         ch, cw = self.cfg.crop
@@ -226,10 +268,7 @@ def selftrain(cfg: SelfTrainConfig, out_dir: str | Path, *, resume: bool = False
         trainer.load_state_dict(load_trainer_state(state_path))
     logger = JSONLLogger(out / "log.jsonl", every=cfg.log_every, tensorboard=tensorboard)
     val_ds = cfg.val_dataset.build() if cfg.val_dataset is not None else None
-    best = {"value": float("inf"), "step": None}
-    best_path = out / "best_student.json"
-    if resume and best_path.exists():
-        best.update(json.loads(best_path.read_text()))
+    selector = _Selector(cfg, unl, out, resume, device)
     paths = {"student": out / "student.safetensors", "teacher": out / "teacher.safetensors"}
     meta = {"selftrain_config": to_dict(cfg)}
 
@@ -240,35 +279,89 @@ def selftrain(cfg: SelfTrainConfig, out_dir: str | Path, *, resume: bool = False
             for who, m in (("student", tr.model), ("teacher", teacher.module)):
                 for k, v in validate(m, val_ds, iters=cfg.val_iters, device=device).items():
                     metrics[f"val_{who}_{k}"] = v
+        due_sel = step % cfg.select_interval == 0 or step == tr.total_steps
+        if due_sel:
+            metrics.update(selector.score(tr.model, metrics))
+        if metrics:
             logger.write({"step": step, **metrics})
         save_checkpoint(paths["student"], tr.model, step=step, metrics=metrics, extra=meta)
         save_checkpoint(paths["teacher"], teacher.module, step=step, metrics=metrics,
                         extra={**meta, "teacher_version": teacher.version})
-        if cfg.select_best and due_val and metrics["val_student_epe"] < best["value"]:
-            best.update(value=metrics["val_student_epe"], step=step)
-            save_checkpoint(out / "best_student.safetensors", tr.model, step=step, metrics=metrics, extra=meta)
-            best_path.write_text(json.dumps(best))
+        if due_sel:
+            selector.consider(tr.model, step, metrics, meta)
         atomic_torch_save(tr.state_dict(), state_path)
 
-    every = cfg.save_every if not cfg.val_every else min(cfg.save_every, cfg.val_every)
+    every = min(cfg.save_every, cfg.select_interval, cfg.val_every or cfg.save_every)
     trainer.hooks = [EMAHook(teacher), logger, ProgressBar(progress, desc="selftrain"), EveryN(every, checkpoint)]
     if stop_after is not None:
         trainer.hooks.append(StopAfter(trainer.step + stop_after))
     t0 = time.time()
-    if resume is False and val_ds is not None and cfg.val_every:
-        start = validate(student, val_ds, iters=cfg.val_iters, device=device)
-        logger.write({"step": 0, **{f"val_student_{k}": v for k, v in start.items()},
-                      **{f"val_teacher_{k}": v for k, v in start.items()}})
-        if cfg.select_best:
-            best.update(value=start["epe"], step=0)
-            save_checkpoint(out / "best_student.safetensors", student, step=0, metrics=start, extra=meta)
-            best_path.write_text(json.dumps(best))
+    if resume is False:
+        start: dict[str, Any] = {}
+        if val_ds is not None and cfg.val_every:
+            m = validate(student, val_ds, iters=cfg.val_iters, device=device)
+            start.update({f"val_student_{k}": v for k, v in m.items()})
+            start.update({f"val_teacher_{k}": v for k, v in m.items()})
+        start.update(selector.score(student, start))
+        logger.write({"step": 0, **start})
+        selector.consider(student, 0, start, meta)
     trainer.fit()
     logger.write({"step": trainer.step, "wall_seconds": time.time() - t0,
                   "cache_hits": step_fn.labeller.hits, "cache_misses": step_fn.labeller.misses})
-    if cfg.select_best:
-        paths["best_student"] = out / "best_student.safetensors"
+    paths["best_student"] = out / "best_student.safetensors"
     return paths
+
+
+class _Selector:
+    """Keeps ``best_student.safetensors`` (+ ``best_student.json``) by the config's ``select`` rule."""
+
+    def __init__(self, cfg: SelfTrainConfig, unlabelled: StepBatches | None, out: Path, resume: bool,
+                 device: torch.device):
+        self.cfg, self.out, self.device = cfg, out, device
+        self.path, self.info_path = out / "best_student.safetensors", out / "best_student.json"
+        self.best: dict[str, Any] = {"value": float("inf"), "step": None, "select": cfg.select}
+        if resume and self.info_path.exists():
+            self.best.update(json.loads(self.info_path.read_text()))
+        self.images: list[tuple[Any, list[int]]] = []
+        if cfg.select == "unsupervised":
+            if unlabelled is None:
+                raise ConfigError("select=unsupervised scores the unlabelled images, but this run has "
+                                  "none; use select=val or select=last")
+            from cststereo.selftrain.selection import spread_indices
+
+            sizes = [len(d) for d in unlabelled.datasets]
+            total = sum(sizes)
+            for ds, n in zip(unlabelled.datasets, sizes):  # share of select_images by dataset size
+                k = max(1, round(cfg.select_images * n / total))
+                self.images.append((ds, spread_indices(n, k)))
+
+    def score(self, model, metrics: dict[str, Any]) -> dict[str, Any]:
+        """The selection metrics of ``model`` (``select_score``: lower is better)."""
+        if self.cfg.select == "unsupervised":
+            from cststereo.selftrain.selection import unsupervised_score
+
+            scores = []
+            for ds, idx in self.images:
+                r = unsupervised_score(model, ds, indices=idx, iters=self.cfg.val_iters, device=self.device)
+                scores += list(r["per_image"].values())
+            return {"select_score": sum(scores) / len(scores)}
+        if self.cfg.select == "val":
+            return {"select_score": metrics["val_student_epe"]} if "val_student_epe" in metrics else {}
+        return {}
+
+    def consider(self, model, step: int, metrics: dict[str, Any], meta: dict) -> None:
+        from cststereo.models import save_checkpoint
+
+        value = metrics.get("select_score")
+        if self.cfg.select == "last":
+            better = True
+        else:
+            better = value is not None and value < self.best["value"]
+        if better:
+            self.best.update(value=float(value) if value is not None else None, step=step)
+            save_checkpoint(self.path, model, step=step, metrics=metrics,
+                            extra={**meta, "selected_by": self.cfg.select})
+            self.info_path.write_text(json.dumps(self.best))
 
 
 PRESETS: dict[str, SelfTrainConfig] = {

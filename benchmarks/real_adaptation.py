@@ -1,0 +1,315 @@
+"""CST domain adaptation on real scenes: self-train on unlabelled real images, evaluate on others.
+
+Data: a folder in the generic layout with ``splits.json`` (``train`` / ``test``), for example the
+27 Middlebury scenes of ``shared/data/real``. The ``train`` images are used WITHOUT their labels
+(the datasets are built with ``labels=False``); the ``test`` split is for reporting only.
+
+Rows (each self-training row: ``--seeds`` seeds, mean and spread):
+  pretrained            the start checkpoint, no self-training
+  SGBM                  OpenCV StereoSGBM 3-way, block 5, numDisparities from the scene's GT range,
+                        holes filled row-wise from the farther neighbour (needs
+                        ``pip install opencv-python-headless``; skipped with a note without it)
+  ST, no filter         self-training with every pseudo-label weighted 1
+  ST, hard filter       w_soft > 0.5
+  CST (soft)            w_soft = w_rc * w_ic
+  CST transductive      CST on the unlabelled ``test`` images themselves, evaluated on them
+The student of each run is the one chosen by the label-free criterion
+(``select=unsupervised``, computed on the run's own unlabelled images); the last student is
+reported too. Every run also logs the half-size EPE of the ``test`` split at each selection check
+(labels read for this report only, never for training or choice), from which Spearman's rho
+between the label-free score and the true EPE across checkpoints is computed per seed.
+
+Metrics: mean over scenes of per-scene EPE (px) and bad-2 (%), all GT pixels, at the stored size
+and at half size (disparities in pixels of the size evaluated).
+
+    python benchmarks/real_adaptation.py --root ../shared/data/real --threads 2 --seeds 3
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+SIZES = (("stored", 1.0), ("half", 0.5))
+MODES = (("ST, no filter", {"filters.mode": "none"}), ("ST, hard filter", {"filters.mode": "hard"}),
+         ("CST (soft)", {}))
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+# ------------------------------------------------------------------------------------- SGBM
+def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float) -> np.ndarray:
+    """OpenCV SGBM 3-way (block 5) disparity of uint8 H,W,3 views, holes filled (H,W float32)."""
+    import cv2
+
+    block = 5
+    ndisp = max(16, int(math.ceil(max_disp * 1.1 / 16.0)) * 16)
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=ndisp, blockSize=block,
+                                 P1=8 * 3 * block ** 2, P2=32 * 3 * block ** 2, disp12MaxDiff=1,
+                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    disp = sgbm.compute(left[..., ::-1].copy(), right[..., ::-1].copy()).astype(np.float32) / 16.0
+    return fill_holes(disp)
+
+
+def fill_holes(disp: np.ndarray) -> np.ndarray:
+    """Replace invalid (<= 0) pixels by the smaller of the nearest valid values left and right
+    on the same row (the background, as KITTI's devkit does); rows with none valid get 0."""
+    out = disp.copy()
+    h, w = out.shape
+    bad = ~(out > 0)
+    for y in range(h):
+        row, b = out[y], bad[y]
+        if not b.any():
+            continue
+        if b.all():
+            row[:] = 0.0
+            continue
+        idx = np.arange(w)
+        last_left = np.maximum.accumulate(np.where(~b, idx, -1))
+        next_right = np.minimum.accumulate(np.where(~b, idx, w)[::-1])[::-1]
+        lv = np.where(last_left >= 0, row[np.clip(last_left, 0, w - 1)], np.inf)
+        rv = np.where(next_right < w, row[np.clip(next_right, 0, w - 1)], np.inf)
+        row[b] = np.minimum(lv, rv)[b]
+    return out
+
+
+def evaluate_sgbm(root: str, split: str, scale: float) -> dict:
+    from cststereo import metrics as M
+    from cststereo.data.registry import build_dataset
+
+    ds = build_dataset("folder", root=root, split=split, scale=scale)
+    rows = []
+    for i in range(len(ds)):
+        s = ds[i]
+        gt = s.disp[0].numpy()
+        valid = s.valid[0].numpy() & np.isfinite(gt)
+        left = s.left.permute(1, 2, 0).numpy().clip(0, 255).astype(np.uint8)
+        right = s.right.permute(1, 2, 0).numpy().clip(0, 255).astype(np.uint8)
+        pred = sgbm_disparity(left, right, float(gt[valid].max()))
+        rows.append({"name": s.name, **M.disparity_metrics(pred, gt, valid)})
+    agg = M.aggregate(rows, "per_image")
+    return {"epe": agg["epe"], "bad2": agg["bad2"], "per_scene": {r["name"]: r["epe"] for r in rows}}
+
+
+# ------------------------------------------------------------------------------------ model
+def evaluate_model(model, root: str, split: str, scale: float) -> dict:
+    from cststereo.data.registry import build_dataset
+    from cststereo.engine.evaluate import evaluate
+
+    ds = build_dataset("folder", root=root, split=split, scale=scale)
+    r = evaluate(model, ds, benchmark=None, progress=False)
+    t = r["tables"]["all"]
+    return {"epe": t["epe"], "bad2": t["bad2"],
+            "per_scene": {row["name"]: row["all"]["epe"] if "all" in row else row.get("epe")
+                          for row in r["per_image"]}}
+
+
+def spearman(a: list[float], b: list[float]) -> float:
+    """Spearman's rank correlation (average ranks for ties)."""
+    def ranks(v):
+        v = np.asarray(v, np.float64)
+        order = np.argsort(v, kind="mergesort")
+        r = np.empty(len(v))
+        r[order] = np.arange(len(v), dtype=np.float64)
+        for val in np.unique(v):  # average tied ranks
+            m = v == val
+            r[m] = r[m].mean()
+        return r
+    if len(a) < 3:
+        return float("nan")
+    ra, rb = ranks(a), ranks(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, out: Path) -> dict:
+    from cststereo.config import replace
+    from cststereo.engine.batches import DatasetSpec
+    from cststereo.engine.selftrain import SelfTrainConfig, selftrain
+    from cststereo.models import load_checkpoint
+
+    unl = DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": args.train_scale})
+    val = DatasetSpec("folder", {"root": args.root, "split": "test", "scale": 0.5})
+    labelled = ()
+    if args.source_per_batch:
+        labelled = (DatasetSpec("synthetic", {"preset": args.source_preset, "n": 100_000,
+                                              "size": [128, 256], "seed": 7}),)
+    cfg = SelfTrainConfig(
+        init=init, datasets=(unl,), labelled=labelled, labelled_per_batch=args.source_per_batch,
+        val_dataset=val, val_every=args.check_every, select="unsupervised", select_images=args.select_images,
+        select_every=args.check_every, batch_size=args.batch_size, crop=tuple(args.crop), steps=args.steps,
+        lr=args.lr, ema_every=args.ema_every, ema_decay=args.ema_decay, seed=seed,
+        save_every=args.check_every, log_every=10)
+    cfg = replace(cfg, overrides) if overrides else cfg
+    t0 = time.time()
+    paths = selftrain(cfg, out, progress=False, tensorboard=False)
+    seconds = time.time() - t0
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    checks = [r for r in log if "select_score" in r and "val_student_epe" in r]
+    rho = spearman([r["select_score"] for r in checks], [r["val_student_epe"] for r in checks])
+    best = json.loads((out / "best_student.json").read_text())
+    res = {"seconds": seconds, "rho": rho, "selected_step": best["step"],
+           "checks": [(r["step"], r["select_score"], r["val_student_epe"]) for r in checks]}
+    for tag, path in (("selected", paths["best_student"]), ("last", paths["student"])):
+        model = load_checkpoint(path)
+        res[tag] = {name: evaluate_model(model, args.root, "test", s) for name, s in SIZES}
+    return res
+
+
+def _mean_spread(vals: list[float]) -> tuple[float, float]:
+    if not vals:
+        return float("nan"), float("nan")
+    return statistics.mean(vals), (statistics.stdev(vals) if len(vals) > 1 else 0.0)
+
+
+def write_report(path: Path, result: dict) -> None:
+    rows = result["rows"]
+    cols = [f"{s} {m}" for s, _ in SIZES for m in ("EPE px", "bad-2 %")]
+    lines = [
+        "# CST domain adaptation on real scenes",
+        "",
+        f"Written by `benchmarks/real_adaptation.py` (commit {result['commit']}, {result['date']}, "
+        f"{result['minutes']:.0f} min on {result['threads']} threads).",
+        "",
+        f"Command: `{result['command']}`",
+        "",
+        f"Start checkpoint: `{result['init']}`. Self-training: {result['steps']} steps, batch "
+        f"{result['batch_size']} crops of {result['crop'][0]}x{result['crop'][1]} from the unlabelled "
+        f"`train` split at scale {result['train_scale']} (labels never read), K = {result['ema_every']}, "
+        f"lambda = {result['ema_decay']}, lr {result['lr']}, "
+        f"{result['source_per_batch']} labelled synthetic `{result['source_preset']}` pair(s) per batch; "
+        f"student chosen by the label-free criterion every {result['check_every']} steps. "
+        f"Seeds: {result['seeds']}.",
+        "",
+        "Evaluated on the `test` split (7 scenes of scene families absent from `train`); mean over "
+        "scenes of per-scene EPE and bad-2 over all GT pixels; 'stored' = the files' size (disparity "
+        "up to 77 px), 'half' = both views and GT resized by 0.5. Self-training rows: mean +- "
+        "standard deviation over seeds.",
+        "",
+        "| row | " + " | ".join(cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
+
+    def fmt(stats):
+        m, sd = stats
+        if math.isnan(m):
+            return "n/a"
+        return f"{m:.2f}" + (f" +- {sd:.2f}" if sd == sd and sd > 0 else "")
+
+    for row in rows:
+        cells = []
+        for s, _ in SIZES:
+            for key in ("epe", "bad2"):
+                vals = row["values"].get(s, {}).get(key, [])
+                cells.append(fmt(_mean_spread(vals)) if vals else "n/a")
+        lines.append(f"| {row['name']} | " + " | ".join(cells) + " |")
+    lines += ["", "Spearman's rho between the label-free selection score and the true half-size EPE "
+              "of the `test` split across the checkpoints of each run (one value per seed; "
+              "positive = the score ranks checkpoints like the EPE does):", ""]
+    for row in rows:
+        if row.get("rho"):
+            lines.append(f"- {row['name']}: " + ", ".join(f"{r:.2f}" for r in row["rho"]) +
+                         f" (selected steps: {', '.join(str(s) for s in row['selected_steps'])})")
+    if result.get("notes"):
+        lines += ["", "Notes:", ""] + [f"- {n}" for n in result["notes"]]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 allow_abbrev=False)
+    ap.add_argument("--root", required=True, help="folder with left/ right/ disp/ splits.json")
+    ap.add_argument("--init", default="raft_stereo_tiny-synth", help="start checkpoint (name or file)")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=80)
+    ap.add_argument("--check-every", type=int, default=20)
+    ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--crop", type=int, nargs=2, default=(96, 192))
+    ap.add_argument("--train-scale", type=float, default=0.5)
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--ema-every", type=int, default=20)
+    ap.add_argument("--ema-decay", type=float, default=0.99)
+    ap.add_argument("--select-images", type=int, default=8)
+    ap.add_argument("--source-per-batch", type=int, default=0,
+                    help="labelled synthetic source pairs mixed into each batch (against forgetting)")
+    ap.add_argument("--source-preset", default="source_wide")
+    ap.add_argument("--rows", default="none,hard,soft,transductive",
+                    help="comma list of self-training rows to run: none, hard, soft, transductive")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--work", default="runs/real_adaptation", help="directory for the runs")
+    ap.add_argument("--out", default="docs/real_adaptation.md")
+    ap.add_argument("--json", default="docs/real_adaptation.json")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    from cststereo.models import load_checkpoint
+
+    t0 = time.time()
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
+    rows: list[dict] = []
+    model = load_checkpoint(args.init)
+    pre = {name: evaluate_model(model, args.root, "test", s) for name, s in SIZES}
+    rows.append({"name": "pretrained", "values": {s: {k: [pre[s][k]] for k in ("epe", "bad2")} for s in pre},
+                 "per_scene": {s: pre[s]["per_scene"] for s in pre}})
+    print("pretrained", {s: (round(pre[s]["epe"], 3), round(pre[s]["bad2"], 4)) for s in pre}, flush=True)
+    try:
+        sg = {name: evaluate_sgbm(args.root, "test", s) for name, s in SIZES}
+        rows.append({"name": "SGBM (OpenCV, 3-way, block 5)",
+                     "values": {s: {k: [sg[s][k]] for k in ("epe", "bad2")} for s in sg},
+                     "per_scene": {s: sg[s]["per_scene"] for s in sg}})
+        print("sgbm", {s: (round(sg[s]["epe"], 3), round(sg[s]["bad2"], 4)) for s in sg}, flush=True)
+    except ImportError:
+        notes.append("SGBM not run: opencv-python-headless is not installed")
+    wanted = [r.strip() for r in args.rows.split(",") if r.strip()]
+    plan = [(name, ov, "train") for (name, ov), key in zip(MODES, ("none", "hard", "soft")) if key in wanted]
+    if "transductive" in wanted:
+        plan.append(("CST transductive (self-trained on the unlabelled test images)", {}, "test"))
+    for name, overrides, split in plan:
+        row = {"name": name, "values": {}, "rho": [], "selected_steps": [], "runs": []}
+        last_row = {"name": name + ", last student", "values": {}}
+        for seed in range(args.seeds):
+            tag = name.split(" (")[0].replace(",", "").replace(" ", "_").lower()
+            res = run_selftrain(args, args.init, split, seed, overrides, work / f"{tag}_seed{seed}")
+            row["runs"].append(res)
+            row["rho"].append(res["rho"])
+            row["selected_steps"].append(res["selected_step"])
+            for target, key in ((row, "selected"), (last_row, "last")):
+                for s, _ in SIZES:
+                    for k in ("epe", "bad2"):
+                        target["values"].setdefault(s, {}).setdefault(k, []).append(res[key][s][k])
+            print(name, "seed", seed, {k: {s: round(res[k][s]["epe"], 3) for s in res[k]}
+                                       for k in ("selected", "last")},
+                  "rho", round(res["rho"], 2), f"{res['seconds']:.0f}s", flush=True)
+        rows += [row, last_row]
+    result = {
+        "rows": rows, "commit": _git_commit(), "date": time.strftime("%Y-%m-%d"),
+        "minutes": (time.time() - t0) / 60, "threads": args.threads, "init": args.init,
+        "command": "python " + " ".join(sys.argv), "steps": args.steps, "batch_size": args.batch_size,
+        "crop": list(args.crop), "train_scale": args.train_scale, "ema_every": args.ema_every,
+        "ema_decay": args.ema_decay, "lr": args.lr, "check_every": args.check_every, "seeds": args.seeds,
+        "source_per_batch": args.source_per_batch, "source_preset": args.source_preset, "notes": notes,
+    }
+    Path(args.json).write_text(json.dumps(result, indent=1, default=float))
+    write_report(Path(args.out), result)
+    print(f"wrote {args.out} and {args.json} ({result['minutes']:.1f} min)")
+
+
+if __name__ == "__main__":
+    main()

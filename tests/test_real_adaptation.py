@@ -1,0 +1,219 @@
+"""Real-data adaptation: the real folder and its splits, the label-free selection criterion,
+a few-step self-training run on real unlabelled scenes from the CLI."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cststereo.data.registry import build_dataset
+from cststereo.engine.batches import DatasetSpec
+from cststereo.engine.selftrain import SelfTrainConfig, selftrain
+from cststereo.errors import ConfigError, FileFormatError
+from cststereo.models import create_model, load_checkpoint, save_checkpoint
+from cststereo.selftrain import selection
+from cststereo.selftrain.teacher import FilterConfig
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+needs_real = pytest.mark.skipif(not (REAL / "splits.json").exists(),
+                                reason="../shared/data/real is not beside the checkout")
+
+
+@pytest.fixture(scope="module")
+def init_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "init.safetensors"
+    save_checkpoint(path, create_model("raft_stereo_tiny"), step=0)
+    return str(path)
+
+
+# ------------------------------------------------------------------------------ the real folder
+@needs_real
+def test_real_folder_loads_with_its_splits():
+    splits = json.loads((REAL / "splits.json").read_text())
+    train = build_dataset("folder", root=str(REAL), split="train")
+    test = build_dataset("folder", root=str(REAL), split="test", scale=0.5)
+    full = build_dataset("folder", root=str(REAL))
+    assert [train[i].name for i in range(len(train))] == splits["train"]
+    assert [test[i].name for i in range(len(test))] == splits["test"]
+    assert not set(splits["train"]) & set(splits["test"])
+    assert len(full) == len(train) + len(test) == 27
+    s_full = full[[full[i].name for i in range(len(full))].index(splits["test"][0])]
+    s_half = test[0]
+    h, w = s_full.size
+    assert s_half.size == (round(h * 0.5), round(w * 0.5))
+    # inf = unknown in the files; valid marks the known pixels; a half-size GT holds half the px
+    fin = s_full.valid[0] & torch.isfinite(s_full.disp[0])
+    assert fin.float().mean() > 0.8
+    hv = s_half.valid[0]
+    ratio = float(s_half.disp[0][hv].median() / s_full.disp[0][fin].median())
+    assert abs(ratio - 0.5) < 0.03
+    unl = build_dataset("folder", root=str(REAL), split="train", labels=False)
+    assert unl[0].disp is None
+
+
+def test_folder_split_errors_are_clear(tmp_path):
+    from cststereo.io import write_image
+
+    for sub in ("left", "right"):
+        (tmp_path / sub).mkdir()
+        write_image(tmp_path / sub / "a.png", np.zeros((16, 16, 3), np.uint8))
+    with pytest.raises(FileFormatError, match="splits.json"):
+        build_dataset("folder", root=str(tmp_path), split="train")
+    (tmp_path / "splits.json").write_text(json.dumps({"train": ["a"], "test": ["b"]}))
+    assert len(build_dataset("folder", root=str(tmp_path), split="train")) == 1
+    with pytest.raises(FileFormatError, match="'val' is not in"):
+        build_dataset("folder", root=str(tmp_path), split="val")
+    with pytest.raises(FileFormatError, match="b"):
+        build_dataset("folder", root=str(tmp_path), split="test")
+
+
+# ------------------------------------------------------------------------- selection criterion
+def _synth_pair(seed=3, size=(64, 128)):
+    from cststereo.data.synthetic import render_pair
+
+    p = render_pair("source", *size, seed=seed)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1))).float()[None]  # noqa: E731
+    return t(p["left"]), t(p["right"]), torch.from_numpy(p["disp"])[None, None], \
+        torch.from_numpy(p["disp_right"])[None, None]
+
+
+def test_criterion_prefers_the_true_disparity():
+    left, right, d_l, d_r = _synth_pair()
+    true = selection.score_prediction(left, right, d_l, d_r)
+    for err in (1.0, 3.0, -3.0):
+        assert selection.score_prediction(left, right, d_l + err, d_r + err) > true + 0.05
+    # a blurry or noisy prediction is worse too
+    noisy = d_l + torch.randn(d_l.shape, generator=torch.Generator().manual_seed(0)) * 2
+    assert selection.score_prediction(left, right, noisy, d_r) > true + 0.05
+    # consistent but wrong everywhere (zero disparity) is the worst of these
+    assert selection.score_prediction(left, right, d_l * 0, d_r * 0) > true + 0.2
+
+
+def test_criterion_ignores_exposure_differences_between_views():
+    left, right, d_l, d_r = _synth_pair()
+    base = selection.score_prediction(left, right, d_l, d_r)
+    darker = selection.score_prediction(left, (right * 0.7 + 10).clamp(0, 255), d_l, d_r)
+    off_by_one = selection.score_prediction(left, right, d_l + 1, d_r + 1)
+    assert abs(darker - base) < 0.5 * (off_by_one - base)
+
+
+def test_error_map_by_hand():
+    # 1 row, constant disparity 2: pixels x < 2 fall outside the right image and count as cap
+    cfg = selection.SelectionConfig(cap=1.0)
+    rng = np.random.default_rng(0)
+    img = torch.from_numpy(rng.uniform(0, 255, (1, 3, 9, 20)).astype(np.float32))
+    right = torch.roll(img, -2, dims=-1)  # right(x) = left(x + 2): true disparity 2
+    d = torch.full((1, 1, 9, 20), 2.0)
+    e = selection.pair_error_map(img, right, d, d, cfg)
+    assert torch.all(e[..., :2] == 1.0)
+    # interior (the 7x7 normalisation windows see the same pixels in both views): exact match
+    assert float(e[..., 5:-5].max()) < 1e-4
+    # a left-right disagreement larger than lrc_abs + lrc_rel * d is charged cap
+    bad_r = d + 2.0
+    assert torch.all(selection.pair_error_map(img, right, d, bad_r, cfg)[..., 2:] == 1.0)
+    ok_r = d + 0.9  # within 1 + 0.02 * 2 px
+    assert float(selection.pair_error_map(img, right, d, ok_r, cfg)[..., 5:-5].max()) < 1e-4
+
+
+def test_spread_indices():
+    assert selection.spread_indices(10, 3) == [0, 4, 9] or selection.spread_indices(10, 3) == [0, 5, 9]
+    assert selection.spread_indices(3, 8) == [0, 1, 2]
+    assert selection.spread_indices(5, 1) == [0]
+    assert selection.spread_indices(0, 4) == []
+
+
+def _poisoned_copy(src: Path, dst: Path, stems: list[str], poison: bool) -> Path:
+    for sub in ("left", "right", "disp"):
+        (dst / sub).mkdir(parents=True)
+    for stem in stems:
+        for sub in ("left", "right"):
+            shutil.copy(src / sub / f"{stem}.png", dst / sub / f"{stem}.png")
+        if poison:
+            (dst / "disp" / f"{stem}.pfm").write_bytes(b"poisoned: not a PFM at all")
+        else:
+            shutil.copy(src / "disp" / f"{stem}.pfm", dst / "disp" / f"{stem}.pfm")
+    (dst / "splits.json").write_text(json.dumps({"train": stems}))
+    return dst
+
+
+@needs_real
+def test_selection_reads_no_label(init_ckpt, tmp_path):
+    """Poisoned label files give the same selection scores and the same chosen student."""
+    stems = json.loads((REAL / "splits.json").read_text())["train"][:2]
+    runs = {}
+    for poison in (False, True):
+        root = _poisoned_copy(REAL, tmp_path / f"data_{poison}", stems, poison)
+        if poison:
+            with pytest.raises(Exception):
+                build_dataset("folder", root=str(root))[0]  # the labels really are unreadable
+        spec = DatasetSpec("folder", {"root": str(root), "split": "train", "scale": 0.25})
+        cfg = SelfTrainConfig(init=init_ckpt, datasets=(spec,), batch_size=1, crop=(32, 64), steps=4,
+                              train_iters=2, filters=FilterConfig(iters=3), ema_every=2, save_every=2,
+                              select="unsupervised", select_images=2, select_every=2, log_every=1, seed=1)
+        selftrain(cfg, tmp_path / f"run_{poison}", progress=False, tensorboard=False)
+        log = [json.loads(x) for x in open(tmp_path / f"run_{poison}" / "log.jsonl")]
+        runs[poison] = ([(r["step"], r["select_score"]) for r in log if "select_score" in r],
+                        json.loads((tmp_path / f"run_{poison}" / "best_student.json").read_text()))
+    assert runs[False] == runs[True]
+    scores = [s for _, s in runs[False][0]]
+    assert [st for st, _ in runs[False][0]] == [0, 2, 4]
+    assert runs[False][1]["step"] == [0, 2, 4][int(np.argmin(scores))]
+    assert runs[False][1]["select"] == "unsupervised"
+
+
+def test_select_modes(init_ckpt, tmp_path):
+    syn = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [48, 80], "seed": 5})
+    base = dict(init=init_ckpt, datasets=(syn,), batch_size=1, crop=(32, 64), steps=2, train_iters=2,
+                filters=FilterConfig(iters=3), ema_every=1, save_every=1, log_every=1)
+    with pytest.raises(ConfigError, match="select=val needs"):
+        SelfTrainConfig(**base, select="val")
+    cfg = SelfTrainConfig(**base, select="last")
+    paths = selftrain(cfg, tmp_path / "last", progress=False, tensorboard=False)
+    best = json.loads((tmp_path / "last" / "best_student.json").read_text())
+    assert best["step"] == 2 and best["select"] == "last"
+    a, b = load_checkpoint(paths["best_student"]), load_checkpoint(paths["student"])
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    cfg = SelfTrainConfig(**base, select="val", val_dataset=syn, val_every=1)
+    selftrain(cfg, tmp_path / "val", progress=False, tensorboard=False)
+    log = [json.loads(x) for x in open(tmp_path / "val" / "log.jsonl")]
+    val = {r["step"]: r["val_student_epe"] for r in log if "val_student_epe" in r}
+    best = json.loads((tmp_path / "val" / "best_student.json").read_text())
+    assert best["step"] == min(val, key=val.get)
+
+
+# ---------------------------------------------------------------- real self-training from the CLI
+@needs_real
+def test_real_selftrain_cli_few_steps(init_ckpt, tmp_path, capsys):
+    from cststereo.cli import main
+
+    out = tmp_path / "real_run"
+    rc = main(["selftrain", "--init", init_ckpt, "--unlabelled", "folder", "--root", str(REAL),
+               "--data", "split=train", "--data", "scale=0.25", "--out", str(out), "--no-progress",
+               "--set", "steps=2", "--set", "batch_size=2", "--set", "crop=[48,96]", "--set", "train_iters=2",
+               "--set", "filters.iters=3", "--set", "ema_every=1", "--set", "select_images=2",
+               "--set", "select_every=1", "--set", "save_every=1"])
+    assert rc == 0, capsys.readouterr().err
+    log = [json.loads(x) for x in open(out / "log.jsonl")]
+    assert [r["step"] for r in log if "select_score" in r] == [0, 1, 2]
+    best = json.loads((out / "best_student.json").read_text())
+    assert best["select"] == "unsupervised" and (out / "best_student.safetensors").exists()
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["datasets"][0]["kwargs"]["split"] == "train"
+
+
+def test_small_images_are_enlarged_to_cover_the_crop():
+    from cststereo.engine.selftrain import _cover_crop
+    from cststereo.types import StereoSample
+
+    left = torch.rand(3, 20, 30) * 255
+    disp = torch.full((1, 20, 30), 4.0)
+    s = StereoSample(left, left.clone(), disp, torch.ones_like(disp, dtype=torch.bool), name="small")
+    with pytest.warns(UserWarning, match="smaller than the crop"):
+        big = _cover_crop(s, (32, 40))
+    h, w = big.size
+    assert h >= 32 and w >= 40
+    assert torch.allclose(big.disp, torch.full_like(big.disp, 4.0 * w / 30), atol=1e-4)
+    assert _cover_crop(s, (16, 16)) is s
