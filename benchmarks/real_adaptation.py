@@ -52,44 +52,9 @@ def _git_commit() -> str:
 
 
 # ------------------------------------------------------------------------------------- SGBM
-def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float) -> np.ndarray:
-    """OpenCV SGBM 3-way (block 5) disparity of uint8 H,W,3 views, holes filled (H,W float32)."""
-    import cv2
-
-    block = 5
-    ndisp = max(16, int(math.ceil(max_disp * 1.1 / 16.0)) * 16)
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=ndisp, blockSize=block,
-                                 P1=8 * 3 * block ** 2, P2=32 * 3 * block ** 2, disp12MaxDiff=1,
-                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-    disp = sgbm.compute(left[..., ::-1].copy(), right[..., ::-1].copy()).astype(np.float32) / 16.0
-    return fill_holes(disp)
-
-
-def fill_holes(disp: np.ndarray) -> np.ndarray:
-    """Replace invalid (<= 0) pixels by the smaller of the nearest valid values left and right
-    on the same row (the background, as KITTI's devkit does); rows with none valid get 0."""
-    out = disp.copy()
-    h, w = out.shape
-    bad = ~(out > 0)
-    for y in range(h):
-        row, b = out[y], bad[y]
-        if not b.any():
-            continue
-        if b.all():
-            row[:] = 0.0
-            continue
-        idx = np.arange(w)
-        last_left = np.maximum.accumulate(np.where(~b, idx, -1))
-        next_right = np.minimum.accumulate(np.where(~b, idx, w)[::-1])[::-1]
-        lv = np.where(last_left >= 0, row[np.clip(last_left, 0, w - 1)], np.inf)
-        rv = np.where(next_right < w, row[np.clip(next_right, 0, w - 1)], np.inf)
-        row[b] = np.minimum(lv, rv)[b]
-    return out
-
-
 def evaluate_sgbm(root: str, split: str, scale: float) -> dict:
     from cststereo import metrics as M
+    from cststereo.baselines import sgbm_sample
     from cststereo.data.registry import build_dataset
 
     ds = build_dataset("folder", root=root, split=split, scale=scale)
@@ -98,9 +63,7 @@ def evaluate_sgbm(root: str, split: str, scale: float) -> dict:
         s = ds[i]
         gt = s.disp[0].numpy()
         valid = s.valid[0].numpy() & np.isfinite(gt)
-        left = s.left.permute(1, 2, 0).numpy().clip(0, 255).astype(np.uint8)
-        right = s.right.permute(1, 2, 0).numpy().clip(0, 255).astype(np.uint8)
-        pred = sgbm_disparity(left, right, float(gt[valid].max()))
+        pred = sgbm_sample(s)
         rows.append({"name": s.name, **M.disparity_metrics(pred, gt, valid)})
     agg = M.aggregate(rows, "per_image")
     return {"epe": agg["epe"], "bad2": agg["bad2"], "per_scene": {r["name"]: r["epe"] for r in rows}}
@@ -257,6 +220,7 @@ def main() -> None:
     ap.add_argument("--json", default="docs/real_adaptation.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    from cststereo.errors import ConfigError
     from cststereo.models import load_checkpoint
 
     t0 = time.time()
@@ -275,8 +239,8 @@ def main() -> None:
                      "values": {s: {k: [sg[s][k]] for k in ("epe", "bad2")} for s in sg},
                      "per_scene": {s: sg[s]["per_scene"] for s in sg}})
         print("sgbm", {s: (round(sg[s]["epe"], 3), round(sg[s]["bad2"], 4)) for s in sg}, flush=True)
-    except ImportError:
-        notes.append("SGBM not run: opencv-python-headless is not installed")
+    except ConfigError as exc:  # OpenCV missing
+        notes.append(f"SGBM not run: {exc}")
     wanted = [r.strip() for r in args.rows.split(",") if r.strip()]
     plan = [(name, ov, "train") for (name, ov), key in zip(MODES, ("none", "hard", "soft")) if key in wanted]
     if "transductive" in wanted:

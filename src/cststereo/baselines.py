@@ -1,0 +1,95 @@
+"""Classical baselines to compare against: OpenCV's semi-global block matching (SGBM).
+
+Needs the optional dependency ``opencv-python-headless`` (``pip install cststereo[sgbm]``); every
+function raises :class:`cststereo.errors.ConfigError` saying so when it is missing.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cststereo.errors import ConfigError, InputError
+
+
+def have_opencv() -> bool:
+    try:
+        import cv2  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float, *, block: int = 5,
+                   fill: bool = True) -> np.ndarray:
+    """SGBM (3-way) disparity of the left view, H,W float32 px, positive.
+
+    left, right: H,W,3 uint8 RGB. ``max_disp`` sets ``numDisparities`` (10 % margin, a multiple of
+    16); ``P1 = 8 * 3 * block**2``, ``P2 = 32 * 3 * block**2``, uniqueness 10, speckle window 100
+    (range 2), left-right check 1 px. With ``fill`` the pixels SGBM leaves invalid get the
+    background value of their row (:func:`fill_holes`), so every pixel has a disparity.
+    """
+    try:
+        import cv2
+    except ImportError:
+        raise ConfigError("SGBM needs OpenCV: pip install opencv-python-headless "
+                          "(or pip install 'cststereo[sgbm]')") from None
+    left, right = np.asarray(left), np.asarray(right)
+    if left.shape != right.shape or left.ndim != 3 or left.shape[2] != 3:
+        raise InputError(f"SGBM needs two H,W,3 images of one size, got {left.shape} and {right.shape}")
+    if left.dtype != np.uint8 or right.dtype != np.uint8:
+        raise InputError(f"SGBM needs uint8 images, got {left.dtype} and {right.dtype}")
+    if not (math.isfinite(max_disp) and max_disp > 0):
+        raise InputError(f"SGBM: max_disp must be a positive number, got {max_disp}")
+    ndisp = max(16, int(math.ceil(max_disp * 1.1 / 16.0)) * 16)
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=ndisp, blockSize=block,
+                                 P1=8 * 3 * block ** 2, P2=32 * 3 * block ** 2, disp12MaxDiff=1,
+                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    bgr_l, bgr_r = np.ascontiguousarray(left[..., ::-1]), np.ascontiguousarray(right[..., ::-1])
+    disp = sgbm.compute(bgr_l, bgr_r).astype(np.float32) / 16.0
+    return fill_holes(disp) if fill else np.where(disp > 0, disp, np.nan).astype(np.float32)
+
+
+def fill_holes(disp: np.ndarray) -> np.ndarray:
+    """Invalid pixels (<= 0 or NaN) get the smaller of the nearest valid values to their left and
+    right on the same row (the background side, as the KITTI devkit's interpolation does); a row
+    with no valid pixel becomes 0."""
+    d = np.asarray(disp, np.float32)
+    if d.ndim != 2:
+        raise InputError(f"fill_holes needs an H,W map, got shape {d.shape}")
+    out = d.copy()
+    h, w = out.shape
+    idx = np.arange(w)
+    for y in range(h):
+        row = out[y]
+        bad = ~(row > 0)
+        if not bad.any():
+            continue
+        if bad.all():
+            row[:] = 0.0
+            continue
+        last_left = np.maximum.accumulate(np.where(~bad, idx, -1))
+        next_right = np.minimum.accumulate(np.where(~bad, idx, w)[::-1])[::-1]
+        lv = np.where(last_left >= 0, row[np.clip(last_left, 0, w - 1)], np.inf)
+        rv = np.where(next_right < w, row[np.clip(next_right, 0, w - 1)], np.inf)
+        row[bad] = np.minimum(lv, rv)[bad]
+    return out
+
+
+def sgbm_sample(sample, max_disp: float | None = None) -> np.ndarray:
+    """SGBM on a :class:`cststereo.types.StereoSample` (3,H,W float 0..255 views).
+
+    ``max_disp`` defaults to the sample's largest ground-truth disparity (the setting of the
+    project's real-scene comparisons: SGBM is given the scene's range) and must be given for an
+    unlabelled sample.
+    """
+    if max_disp is None:
+        if sample.disp is None:
+            raise InputError(f"SGBM on {sample.name}: no ground truth to take the disparity range from; "
+                             "give max_disp")
+        gt = sample.disp[0].numpy()
+        ok = np.isfinite(gt) & (sample.valid[0].numpy() if sample.valid is not None else True)
+        max_disp = float(gt[ok].max())
+    to_u8 = lambda t: t.permute(1, 2, 0).numpy().round().clip(0, 255).astype(np.uint8)  # noqa: E731
+    return sgbm_disparity(to_u8(sample.left), to_u8(sample.right), max_disp)

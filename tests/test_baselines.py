@@ -1,0 +1,51 @@
+"""The SGBM baseline: hole filling by hand, accuracy on exact synthetic pairs, clear errors."""
+import sys
+
+import numpy as np
+import pytest
+
+from cststereo import baselines
+from cststereo.errors import ConfigError, InputError
+
+
+def test_fill_holes_by_hand():
+    d = np.array([[0, 5, 0, 0, 3, 0],
+                  [7, 7, 7, 7, 7, 7],
+                  [0, 0, 0, 0, 0, 0],
+                  [np.nan, 2, -1, 9, 0, 0]], np.float32)
+    f = baselines.fill_holes(d)
+    np.testing.assert_array_equal(f[0], [5, 5, 3, 3, 3, 3])  # the smaller (background) neighbour
+    np.testing.assert_array_equal(f[1], d[1])
+    np.testing.assert_array_equal(f[2], 0)
+    np.testing.assert_array_equal(f[3], [2, 2, 2, 9, 9, 9])
+    assert np.isnan(d[3, 0])  # the input is not modified
+
+
+@pytest.mark.skipif(not baselines.have_opencv(), reason="opencv-python-headless is not installed")
+def test_sgbm_is_accurate_on_an_exact_synthetic_pair():
+    from cststereo.data.synthetic import render_pair
+
+    p = render_pair("source", 128, 256, seed=11, degrade=False)
+    pred = baselines.sgbm_disparity(p["left"], p["right"], float(p["disp"].max()))
+    assert pred.shape == p["disp"].shape and np.isfinite(pred).all() and (pred >= 0).all()
+    err = np.abs(pred - p["disp"])[p["nocc"]]
+    assert np.median(err) < 0.5 and (err > 3).mean() < 0.15
+    # a right view shifted by 4 more pixels moves the answer by 4 px
+    shifted = np.roll(p["right"], -4, axis=1)
+    pred4 = baselines.sgbm_disparity(p["left"], shifted, float(p["disp"].max()) + 4)
+    inner = p["nocc"].copy()
+    inner[:, -8:] = False
+    assert abs(np.median((pred4 - pred)[inner]) - 4.0) < 0.3
+
+
+def test_sgbm_errors(monkeypatch):
+    img = np.zeros((16, 32, 3), np.uint8)
+    if baselines.have_opencv():
+        with pytest.raises(InputError, match="uint8"):
+            baselines.sgbm_disparity(img.astype(np.float32), img, 8)
+        with pytest.raises(InputError, match="one size"):
+            baselines.sgbm_disparity(img, img[:8], 8)
+    monkeypatch.setitem(sys.modules, "cv2", None)  # as if OpenCV were not installed
+    assert not baselines.have_opencv()
+    with pytest.raises(ConfigError, match="pip install opencv-python-headless"):
+        baselines.sgbm_disparity(img, img, 8)
