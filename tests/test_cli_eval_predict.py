@@ -57,7 +57,8 @@ def test_predict_pair_writes_pfm_png_kitti_and_confidence(setup):
     right = torch.from_numpy(io.read_image(root / "pairs" / "right" / "000000.png", dtype="float32")).permute(2, 0, 1)
     with torch.no_grad():
         ref = model(left[None], right[None], iters=3).disp[0, 0].numpy()
-    np.testing.assert_allclose(disp, ref, atol=1e-5)
+    # negative disparities are written as 0 (the rule predict --help documents)
+    np.testing.assert_allclose(disp, np.clip(ref, 0, None), atol=1e-5)
     kitti, valid = io.read_disparity(out / "000000_kitti.png")
     np.testing.assert_allclose(kitti[valid], np.clip(ref, 0, None)[valid], atol=1 / 256)
     for key in ("w_rc", "w_ic", "w_soft"):

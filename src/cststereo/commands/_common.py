@@ -223,3 +223,57 @@ def finished_message(command: str, args, step: int, steps: int) -> str:
 
     return (f"the run in {args.out} is finished (step {step} of steps={steps}); nothing to do. To train "
             f"longer: cststereo {command} --out {shlex.quote(str(args.out))} --resume --set steps=N with N > {step}")
+
+
+# -- one --scale option (predict, evaluate, selftrain, demo) -----------------------------------
+
+SCALE_HELP = ("resize the input pairs by S before the network (e.g. 0.5 for half size: a model "
+              "trained on small images then sees disparities in its range)")
+
+
+def _scale_value(text: str) -> float:
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number (e.g. 0.5)") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text}")
+    return v
+
+
+def add_scale_arg(p: argparse.ArgumentParser, effect: str) -> None:
+    """The shared ``--scale S`` option; ``effect`` says what it means for this subcommand."""
+    p.add_argument("--scale", type=_scale_value, default=None, metavar="S", help=f"{SCALE_HELP}; {effect}")
+
+
+def checkpoint_facts(checkpoint: str) -> dict:
+    """What a checkpoint's metadata says about how it was trained: ``train_scale`` (or None) and
+    ``disp_range`` ((lo, hi, what) px at the working scale, or None). Never raises: a checkpoint
+    without metadata (or one that cannot be read here) gives Nones."""
+    from cststereo.models.checkpoint import read_checkpoint_metadata, train_scale, trained_disp_range
+
+    try:
+        meta = read_checkpoint_metadata(checkpoint)
+    except Exception:  # load_model reports an unreadable checkpoint; these facts are optional
+        return {"train_scale": None, "disp_range": None}
+    return {"train_scale": train_scale(meta), "disp_range": trained_disp_range(meta)}
+
+
+def fmt_size(h: int, w: int) -> str:
+    """Sizes are written one way everywhere: height x width."""
+    return f"{int(h)}x{int(w)} (HxW)"
+
+
+def beyond_range_warning(n_beyond: int, n_total: int, disp_range, scale: float, command: str) -> str | None:
+    """The warning naming the share of predicted pixels above the largest disparity the model was
+    trained on (``disp_range`` from :func:`checkpoint_facts`), or None when there are none."""
+    if disp_range is None or n_total <= 0 or n_beyond <= 0:
+        return None
+    lo, hi, what = disp_range
+    share = 100.0 * n_beyond / n_total
+    hint = f"; try a smaller --scale (e.g. {scale / 2:g})" if share >= 1.0 else ""
+    return (f"cststereo {command}: warning: {share:.1f} % of the predicted pixels have a disparity above "
+            f"{hi:.1f} px at the network's working scale (--scale {scale:g}), the largest the model was "
+            f"trained on ({lo:.1f}..{hi:.1f} px, {what}); those predictions are unreliable{hint}")

@@ -3,19 +3,21 @@ from __future__ import annotations
 
 HELP = "the main job: evaluate, self-train with CST on unlabelled target images, evaluate, report"
 DESCRIPTION = """\
-Runs the whole method on CPU with the shipped pretrained model (raft_stereo_tiny-synth):
-  1. evaluates it on the real Middlebury 2014 Motorcycle pair (bundled with scikit-image, at
-     half of its 500x741 size) and on a held-out synthetic target-domain set;
+Runs the whole method on CPU with the shipped pretrained model, offline:
+  1. evaluates it, and OpenCV's SGBM, on 7 held-out real Middlebury scenes (shipped in the
+     package at half size) and on the Middlebury 2014 Motorcycle pair (bundled with
+     scikit-image, at half of its 500x741 size);
   2. measures how well the MRPCF/IPCF weights rank its errors (vs LRC, DDE, random, oracle);
-  3. self-trains it with CST on the UNLABELLED target images (Motorcycle crops + synthetic
-     target pairs; their labels are never read), choosing the checkpoint on the synthetic
-     held-out set only;
+  3. self-trains it with CST on UNLABELLED real images (8 other Middlebury scenes shipped
+     without labels, and Motorcycle's images), choosing the student by a label-free score
+     computed on those images (no ground truth is used to train or to choose);
   4. evaluates again and writes OUT/report.html, OUT/report.md, OUT/metrics.json and
-     OUT/predictions/*.pfm.
-The full run takes about 10 minutes on 2 cores, --quick about 1-2 minutes.
+     OUT/predictions/SET/*.pfm; the report names the checkpoint to keep.
+The full run takes about 10 minutes on 2 cores, --quick under 2 minutes.
 
 With --left/--right the same job runs on your own rectified pairs (files, folders or globs);
---gt (optional) is used only for the before/after evaluation.
+the teacher then runs on the training crops, so a step costs the same whatever the number
+and size of your images. --gt (optional) is used only for the before/after evaluation.
 
 Examples:
   cststereo demo --out demo_out
@@ -25,7 +27,7 @@ Examples:
 
 
 def add_arguments(p) -> None:
-    from cststereo.commands._common import add_runtime_args
+    from cststereo.commands._common import add_runtime_args, add_scale_arg
 
     p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     p.add_argument("--quick", action="store_true", help="a short run (a few steps) to check the set-up")
@@ -33,8 +35,9 @@ def add_arguments(p) -> None:
     p.add_argument("--left", default=None, help="your left image(s): file, folder or glob")
     p.add_argument("--right", default=None, help="your right image(s), paired by name as in predict --help")
     p.add_argument("--gt", default=None, help="optional ground truth disparity file(s) for evaluation only")
-    p.add_argument("--scale", type=float, default=None,
-                   help="resize the real pairs by this factor (default 0.5 for Motorcycle, 1 for your pairs)")
+    add_scale_arg(p, "here the real pairs (Motorcycle or --left/--right) are resized by S for the evaluation and "
+                     "the self-training, and the report's maps are at that size (default 0.5 for Motorcycle, "
+                     "1 for your pairs)")
     p.add_argument("--steps", type=int, default=None, help="self-training steps (default 240, --quick 12)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a DemoConfig value")
     p.add_argument("--seed", type=int, default=0)
@@ -61,17 +64,21 @@ def run(args) -> int:
             if len(gts) != len(pairs):
                 raise ConfigError(f"--gt gives {len(gts)} files for {len(pairs)} pairs")
             over["gt"] = gts
-    elif args.scale:
+    elif args.scale is not None:
         over["real_scale"] = args.scale
     if args.steps is not None:
         over["steps"] = args.steps
-        over.setdefault("val_every", max(1, args.steps // 6))
+        over.setdefault("check_every", max(1, args.steps // 6))
     over.update(parse_overrides(args.set))
     cfg = replace(DemoConfig(), over)
     result = run_demo(cfg, args.out, progress=not args.no_progress)
-    key = next(iter(result["before"]))
+    key = result["main_set"]
     b, a = result["before"][key], result["after"][key]
     print(f"{key}: EPE {b['epe']:.2f} -> {a['epe']:.2f} px, bad-2 {b['bad2']:.1f} -> {a['bad2']:.1f} %"
           if "epe" in b else f"{key}: predictions written")
+    if key in result["sgbm"]:
+        g = result["sgbm"][key]
+        print(f"{key}: SGBM EPE {g['epe']:.2f} px, bad-2 {g['bad2']:.1f} %")
+    print(f"keep: {result['keep']}")
     print(f"report: {args.out}/report.html  metrics: {args.out}/metrics.json  ({result['seconds']:.0f} s)")
     return 0

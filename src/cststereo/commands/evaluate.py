@@ -23,9 +23,12 @@ DATASET_NAMES = ("eth3d", "folder", "holopix50k", "instereo2k", "kitti2012", "ki
 
 
 def add_arguments(p) -> None:
-    from cststereo.commands._common import add_model_args, add_runtime_args
+    from cststereo.commands._common import add_model_args, add_runtime_args, add_scale_arg
 
     add_model_args(p)
+    add_scale_arg(p, "the prediction is resized back and scored at the dataset's size in its pixels "
+                     "(--data scale=S instead resizes the ground truth too and scores at the reduced size); "
+                     "default 1")
     p.add_argument("--dataset", required=True,
                    help="registered dataset: " + ", ".join(DATASET_NAMES) + " (folder: --root DIR with left/, "
                         "right/, disp/, paired by name; pairs: files, --data left=L.png --data right=R.png "
@@ -49,7 +52,10 @@ def run(args) -> int:
     import json
     from pathlib import Path
 
-    from cststereo.commands._common import load_model, setup_runtime, write_json
+    import sys
+
+    from cststereo.commands._common import (beyond_range_warning, checkpoint_facts, load_model, setup_runtime,
+                                            write_json)
     from cststereo.config import parse_overrides
     from cststereo.data.registry import build_dataset
     from cststereo.engine.evaluate import evaluate, format_table
@@ -60,10 +66,22 @@ def run(args) -> int:
         kwargs["root"] = args.root
     dataset = build_dataset(args.dataset, **kwargs)
     model = load_model(args)
+    facts = checkpoint_facts(args.checkpoint)
+    scale = 1.0 if args.scale is None else args.scale
+    if facts["train_scale"] is not None and facts["train_scale"] != scale:
+        print(f"cststereo evaluate: note: {args.checkpoint} was self-trained at scale {facts['train_scale']:g} "
+              f"(train_scale in its metadata); this evaluation uses --scale {scale:g}", file=sys.stderr)
     benchmark = None if args.benchmark == "plain" else args.benchmark
+    rng = facts["disp_range"]
     result = evaluate(model, dataset, iters=args.iters, benchmark=benchmark, max_disp=args.max_disp,
                       device=args.device, progress=not args.no_progress, limit=args.limit,
-                      keep_predictions=args.save_predictions)
+                      keep_predictions=args.save_predictions, scale=scale,
+                      max_trained_disp=None if rng is None else rng[1])
+    if "beyond_range" in result:
+        b = result["beyond_range"]
+        msg = beyond_range_warning(b["pixels"], b["of"], rng, scale, "evaluate")
+        if msg:
+            print(msg, file=sys.stderr)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -79,6 +97,6 @@ def run(args) -> int:
         print(json.dumps({"benchmark": result["benchmark"], **result["tables"]}, indent=2, default=str))
     else:
         print(f"{args.dataset}: {len(result['per_image'])} images, metric definition: {result['benchmark']}, "
-              f"{result['seconds_per_image']:.2f} s/image")
+              f"--scale {scale:g}, {result['seconds_per_image']:.2f} s/image")
         print(format_table(result["tables"]))
     return 0

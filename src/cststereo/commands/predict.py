@@ -4,16 +4,29 @@ from __future__ import annotations
 HELP = "predict disparity for a stereo pair or folders/globs of pairs (PFM + colour PNG)"
 DESCRIPTION = """\
 Predict the left view's disparity for rectified stereo pairs. For each pair writes
-<name>.pfm (float disparity in pixels), <name>.png (colourised, fixed range, colour bar range
-printed) and with --kitti <name>_kitti.png (uint16, d*256). With --confidence also the
-consistency maps w_rc (multi-resolution), w_ic (iterations) and w_soft = w_rc * w_ic.
+<name>.pfm (float disparity in pixels), <name>.png (colourised, with a colour bar giving the
+range in px) and with --kitti <name>_kitti.png (uint16, d*256). With --confidence also the
+consistency maps w_rc (multi-resolution), w_ic (iterations) and w_soft = w_rc * w_ic, as PFM
+and as grey PNG with a bar (white = 1 = trusted, black = 0 = rejected).
+
+The colour range is 0..--vmax; by default --vmax is the largest disparity predicted in the
+run (over all its pairs, not per image), so the PNGs of one folder share their colours.
+Negative disparities (a match to the right of the left pixel, impossible for a rectified pair:
+a network error) are written as 0 in the PFM, PNG and KITTI outputs; the line printed for each
+pair says how many pixels were clamped. Sizes are printed as HxW (height x width).
+
+--scale S runs the network on the pair resized by S; the outputs are at the input size with
+disparities in input pixels. Without --scale a self-trained checkpoint's train_scale is used
+(a line says so), else 1. A warning gives the share of pixels whose disparity (at the
+network's working scale) lies above the range the model was trained on, where known.
 
 --left/--right take a file each, a folder each or quoted globs; pairs are matched by name: the
 same file stem, or stems that differ only in _L/_R, left/right, im0/im1 or view1/view5.
 
 Examples:
   cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred
-  cststereo predict -c run/last.safetensors --left 'data/left/*.png' --right 'data/right/*.png' --out pred --kitti
+  cststereo predict -c runs/cst/best_student.safetensors --left 'data/left/*.png' --right 'data/right/*.png' --out pred --kitti
+  cststereo predict -c raft_stereo_tiny-synth --left my_pairs/left --right my_pairs/right --out pred_half --scale 0.5 --confidence
 """
 
 
@@ -21,17 +34,21 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
 
 def add_arguments(p) -> None:
-    from cststereo.commands._common import add_model_args, add_runtime_args
+    from cststereo.commands._common import add_model_args, add_runtime_args, add_scale_arg
 
     add_model_args(p)
     p.add_argument("--left", required=True, help="left image, folder or glob")
     p.add_argument("--right", required=True, help="right image, folder or glob")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--kitti", action="store_true", help="also write KITTI 16-bit PNG disparities")
-    p.add_argument("--vmax", type=float, default=None, help="upper end of the colour range (default: 99th percentile)")
+    p.add_argument("--vmax", type=float, default=None,
+                   help="upper end of the colour range in px (default: the largest disparity of the run, "
+                        "shared by all its PNGs)")
     p.add_argument("--confidence", action="store_true",
                    help="also write the w_rc, w_ic and w_soft confidence maps (PFM + PNG)")
     p.add_argument("--scales", default="1.5,1,0.75", help="teacher scales for --confidence (default 1.5,1,0.75)")
+    add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
+                     "train_scale of a self-trained checkpoint, said when used, else 1)")
     add_runtime_args(p)
 
 
@@ -64,6 +81,7 @@ def _pairs(left: str, right: str) -> list[tuple[str, str]]:
 
 
 def run(args) -> int:
+    import sys
     import time
     from pathlib import Path
 
@@ -72,48 +90,96 @@ def run(args) -> int:
     from tqdm.auto import tqdm
 
     from cststereo import io
-    from cststereo.commands._common import load_model, setup_runtime
-    from cststereo.engine.evaluate import predict
-    from cststereo.errors import check_same_size
+    from cststereo.commands._common import (beyond_range_warning, checkpoint_facts, fmt_size, load_model,
+                                            setup_runtime)
+    from cststereo.engine.evaluate import predict, working_size
+    from cststereo.errors import ConfigError, check_same_size
 
     setup_runtime(args)
+    if args.vmax is not None and not args.vmax > 0:
+        raise ConfigError(f"--vmax must be > 0 (px), got {args.vmax:g}")
     pairs = _pairs(args.left, args.right)
     model = load_model(args)
+    facts = checkpoint_facts(args.checkpoint)
+    if args.scale is not None:
+        scale = args.scale
+    elif facts["train_scale"] is not None:
+        scale = facts["train_scale"]
+        print(f"cststereo predict: using --scale {scale:g}, the scale {args.checkpoint} was self-trained at "
+              "(train_scale in its metadata); give --scale to choose another")
+    else:
+        scale = 1.0
+    rng = facts["disp_range"]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device(args.device)
     scales = tuple(float(s) for s in args.scales.split(","))
-    times = []
+    times, names = [], []
+    n_beyond = n_pixels = 0
+    run_max = 0.0
     for lpath, rpath in tqdm(pairs, desc="predict", disable=args.no_progress or len(pairs) == 1):
         left = torch.from_numpy(io.read_image(lpath, dtype="float32")).permute(2, 0, 1)[None]
         right = torch.from_numpy(io.read_image(rpath, dtype="float32")).permute(2, 0, 1)[None]
         check_same_size(f"left image {lpath}", left, f"right image {rpath}", right)
         left, right = left.to(device), right.to(device)
         t0 = time.perf_counter()
-        disp = predict(model, left, right, iters=args.iters).disp[0, 0].float().cpu().numpy()
+        res = predict(model, left, right, iters=args.iters, scale=scale)
         times.append(time.perf_counter() - t0)
+        disp = res.disp[0, 0].float().cpu().numpy()
+        if rng is not None:
+            work = res.aux.get("disp_work", res.disp)
+            n_beyond += int((work > rng[1]).sum())
+            n_pixels += work.numel()
+        lo, hi = float(np.nanmin(disp)), float(np.nanmax(disp))
+        n_neg = int((disp < 0).sum())
+        disp = np.where(disp < 0, np.float32(0), disp).astype(np.float32)  # the documented rule
+        run_max = max(run_max, float(np.nanmax(disp)) if np.isfinite(disp).any() else 0.0)
         name = Path(lpath).stem
+        names.append(name)
         io.write_pfm(out / f"{name}.pfm", disp)
-        vmin, vmax = io.write_disparity_png(out / f"{name}.png", disp, vmin=0.0, vmax=args.vmax)
         if args.kitti:
             io.write_kitti_disparity(out / f"{name}_kitti.png", disp)
         if args.confidence:
-            _write_confidence(model, left, right, out, name, scales, args.iters)
-        print(f"{lpath}: {disp.shape[1]}x{disp.shape[0]}, disparity {np.min(disp):.2f}..{np.max(disp):.2f} px "
-              f"(colour range {vmin:.1f}..{vmax:.1f}), {times[-1]:.2f} s")
+            _write_confidence(model, left, right, out, name, scales, args.iters, scale)
+        H, W = disp.shape
+        at = "" if scale == 1 else f", network at {fmt_size(*working_size(H, W, scale))} (--scale {scale:g})"
+        neg = f" ({n_neg} negative pixels written as 0)" if n_neg else ""
+        print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}, {times[-1]:.2f} s")
+    # the PNGs once every pair is predicted: one colour range for the whole run
+    vmax = args.vmax if args.vmax is not None else (run_max if run_max > 0 else 1.0)
+    for name in names:
+        io.write_disparity_png(out / f"{name}.png", io.read_pfm(out / f"{name}.pfm"), vmin=0.0, vmax=vmax,
+                               colorbar=True, label="disparity [px]")
+    how = "--vmax" if args.vmax is not None else "the largest disparity of this run; --vmax V fixes it"
+    print(f"colour PNGs: disparity 0..{vmax:.1f} px ({how})")
     if len(times) > 1:
         print(f"{len(times)} pairs, mean {sum(times) / len(times):.2f} s per pair")
+    msg = beyond_range_warning(n_beyond, n_pixels, rng, scale, "predict")
+    if msg:
+        print(msg, file=sys.stderr)
     return 0
 
 
-def _write_confidence(model, left, right, out, name, scales, iters) -> None:
-    import numpy as np
+def _write_confidence(model, left, right, out, name, scales, iters, scale: float = 1.0) -> None:
+    """w_rc, w_ic, w_soft (PFM + grey PNG with a bar) at the input size; with ``scale`` != 1 the
+    teacher runs on the resized pair (as the disparity) and the weights are resized back."""
+    import torch.nn.functional as F
 
     from cststereo import io
+    from cststereo.engine.evaluate import working_size
     from cststereo.selftrain.teacher import FilterConfig, teacher_pass
 
+    H, W = left.shape[-2:]
+    h, w = working_size(H, W, scale)
+    if (h, w) != (H, W):
+        left, right = (F.interpolate(x, size=(h, w), mode="bilinear", antialias=True, align_corners=False)
+                       .clamp_(0.0, 255.0) for x in (left, right))
     t = teacher_pass(model, left, right, FilterConfig(scales=scales, iters=iters))
     for key in ("w_rc", "w_ic", "w_soft"):
-        arr = getattr(t, key)[0, 0].float().cpu().numpy()
+        m = getattr(t, key).float()
+        if (h, w) != (H, W):
+            m = F.interpolate(m, size=(H, W), mode="bilinear", align_corners=False).clamp_(0.0, 1.0)
+        arr = m[0, 0].cpu().numpy()
         io.write_pfm(out / f"{name}_{key}.pfm", arr)
-        io.write_image(out / f"{name}_{key}.png", (np.clip(arr, 0, 1) * 255).astype("uint8"))
+        io.write_confidence_png(out / f"{name}_{key}.png", arr,
+                                label=f"{key}: white 1 = trusted, black 0 = rejected")

@@ -29,7 +29,7 @@ Examples:
 
 
 def add_arguments(p) -> None:
-    from cststereo.commands._common import add_run_args, add_runtime_args
+    from cststereo.commands._common import add_run_args, add_runtime_args, add_scale_arg
 
     p.add_argument("--preset", default=None, help="named recipe: tiny-target, paper")
     p.add_argument("--config", default=None, help="JSON file with a full SelfTrainConfig")
@@ -38,9 +38,11 @@ def add_arguments(p) -> None:
                    help="registered dataset to self-train on (its labels are never read)")
     p.add_argument("--root", default=None, help="root folder of --unlabelled")
     p.add_argument("--data", action="append", default=[], metavar="KEY=VALUE",
-                   help="extra option of --unlabelled (e.g. scale=0.5); repeatable")
+                   help="extra option of --unlabelled (e.g. split=train); repeatable")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (dotted for nesting); repeatable")
+    add_scale_arg(p, "sets the scale option of the unlabelled datasets (as --data scale=S); the "
+                     "checkpoints remember it (train_scale) and predict then uses it by default")
     add_run_args(p)
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     add_runtime_args(p)
@@ -83,6 +85,10 @@ def run(args) -> int:
         kw = parse_overrides(args.data)
         if args.root:
             kw["root"] = args.root
+        if args.scale is not None:
+            if "scale" in kw and float(kw["scale"]) != args.scale:
+                raise ConfigError(f"--scale {args.scale:g} and --data scale={kw['scale']} disagree; give one")
+            kw["scale"] = args.scale
         overrides["datasets"] = [{"name": args.unlabelled, "kwargs": kw, "weight": 1.0}]
         if args.preset:  # the preset's validation set belongs to its own data
             overrides.setdefault("val_dataset", None)
@@ -95,6 +101,8 @@ def run(args) -> int:
                               "or --resume alone to continue the run in --out)")
         cfg = ST.SelfTrainConfig()
     cfg = replace(cfg, overrides)
+    if args.scale is not None and not args.unlabelled:  # the datasets of --preset / --config / the run
+        cfg = replace(cfg, {"datasets": _with_scale(cfg.datasets, args.scale)})
     C.check_device(cfg.device, option="device")
     if args.print_config:
         print(json.dumps(to_dict(cfg), indent=2))
@@ -121,6 +129,23 @@ def run(args) -> int:
         print(f"{k}: {v}")
     print(recommendation(args.out, cfg))
     return 0
+
+
+def _with_scale(datasets, scale: float) -> list[dict]:
+    """The unlabelled datasets with their ``scale`` option set to ``scale`` (where the reader has one)."""
+    from cststereo.data.registry import dataset_options
+    from cststereo.errors import ConfigError
+
+    out, took = [], False
+    for d in datasets:
+        kw = dict(d.kwargs)
+        if "scale" in dataset_options(d.name):
+            kw["scale"], took = scale, True
+        out.append({"name": d.name, "kwargs": kw, "weight": d.weight})
+    if not took:
+        names = ", ".join(sorted({d.name for d in datasets})) or "none"
+        raise ConfigError(f"--scale: none of the unlabelled datasets ({names}) has a scale option")
+    return out
 
 
 def recommendation(out, cfg) -> str:

@@ -5,14 +5,17 @@ training and by the demo.
 """
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, Iterable
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from cststereo import metrics as M
-from cststereo.errors import InputError
+from cststereo.errors import ConfigError, InputError
+from cststereo.types import StereoOutput
 
 #: default benchmark definition(s) by the dataset name a reader puts into ``StereoSample.dataset``
 DEFAULT_BENCHMARK = {
@@ -24,15 +27,55 @@ DEFAULT_BENCHMARK = {
 }
 
 
+def working_size(height: int, width: int, scale: float) -> tuple[int, int]:
+    """The size ``scale`` resizes an ``height`` x ``width`` image to (as the datasets' ``scale``)."""
+    return max(1, round(height * scale)), max(1, round(width * scale))
+
+
+def _resize_to_input(disp: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """B,1,h,w disparity in working pixels -> B,1,height,width in input pixels (bilinear)."""
+    h, w = disp.shape[-2:]
+    if (h, w) == (height, width):
+        return disp
+    up = F.interpolate(disp.float(), size=(height, width), mode="bilinear", align_corners=False)
+    return up * (width / w)
+
+
 @torch.no_grad()
-def predict(model, left: torch.Tensor, right: torch.Tensor, *, iters: int | None = None):
-    """Eval-mode prediction for a batch; returns the model's :class:`StereoOutput`."""
+def predict(model, left: torch.Tensor, right: torch.Tensor, *, iters: int | None = None, scale: float = 1.0):
+    """Eval-mode prediction for a batch; returns the model's :class:`StereoOutput`.
+
+    ``scale`` != 1: the network sees the pair resized by ``scale`` (antialiased bilinear, to
+    round(H * scale) x round(W * scale), as a dataset's ``scale`` option) and the result comes back
+    at the INPUT size in INPUT pixels: ``disp`` (and each of ``disp_iters``) is the working-scale
+    prediction resized bilinearly to H x W and divided by the width ratio (about ``scale``).
+    ``aux["disp_work"]`` keeps the network's own B,1,h,w prediction (working pixels) and
+    ``aux["work_scale"]`` the width ratio w/W used.
+    """
+    scale = float(scale)
+    if not (math.isfinite(scale) and scale > 0):
+        raise ConfigError(f"scale must be a number > 0, got {scale!r}")
+    H, W = left.shape[-2:]
+    h, w = working_size(H, W, scale)
+    if (h, w) != (H, W):
+        def down(x):
+            return F.interpolate(x.float(), size=(h, w), mode="bilinear", antialias=True,
+                                 align_corners=False).clamp_(0.0, 255.0)
+
+        left, right = down(left), down(right)
     was_training = model.training
     model.eval()
     try:
-        return model(left, right, iters=iters)
+        out = model(left, right, iters=iters)
     finally:
         model.train(was_training)
+    if (h, w) == (H, W):
+        return out
+    aux = dict(out.aux)
+    aux["disp_work"], aux["work_scale"] = out.disp, w / W
+    iters_up = [_resize_to_input(d, H, W) for d in out.disp_iters]
+    disp = iters_up[-1] if iters_up else _resize_to_input(out.disp, H, W)
+    return StereoOutput(disp=disp, disp_iters=iters_up, aux=aux)
 
 
 def _score(sample, pred: np.ndarray, benchmark: str | None, max_disp: float | None) -> dict[str, dict]:
@@ -64,15 +107,21 @@ def _aggregate(name: str, rows: list[dict], benchmark: str | None) -> dict:
 
 def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: str | None = "auto",
              max_disp: float | None = None, device: torch.device | str = "cpu", progress: bool = True,
-             limit: int | None = None, keep_predictions: bool = False) -> dict[str, Any]:
+             limit: int | None = None, keep_predictions: bool = False, scale: float = 1.0,
+             max_trained_disp: float | None = None) -> dict[str, Any]:
     """Evaluate ``model`` on every labelled sample of ``dataset``.
+
+    ``scale``: the network sees each pair resized by ``scale`` and its prediction is scored at the
+    dataset's size in the dataset's pixels (see :func:`predict`). ``max_trained_disp``: count the
+    predicted pixels whose disparity at the working scale exceeds it (``"beyond_range"``).
 
     ``benchmark``: a name of :data:`cststereo.metrics.BENCHMARKS`, ``None`` for plain metrics on
     the valid (and, where known, non-occluded) mask, or ``"auto"`` to pick the benchmark's own
     definition from the dataset name. Returns ``{"per_image": [...], "aggregate": {...},
     "tables": {mask_name: aggregate}, "benchmark": name, "seconds_per_image": t}``; the
     ``aggregate`` entry is the first table (the headline). With ``keep_predictions`` the
-    predictions are returned too (``"predictions"``: name -> H,W float32).
+    predictions are returned too (``"predictions"``: name -> H,W float32). ``"scale"`` is
+    the ``scale`` used.
     """
     from tqdm.auto import tqdm
 
@@ -83,6 +132,7 @@ def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: s
     preds: dict[str, np.ndarray] = {}
     chosen = None
     elapsed = 0.0
+    n_beyond = n_pixels = 0
     for i in tqdm(range(n), desc="evaluate", disable=not progress, dynamic_ncols=True):
         sample = dataset[i]
         if sample.disp is None:
@@ -90,8 +140,13 @@ def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: s
         if chosen is None:
             chosen = DEFAULT_BENCHMARK.get(sample.dataset) if benchmark == "auto" else benchmark
         t0 = time.perf_counter()
-        out = predict(model, sample.left[None].to(device), sample.right[None].to(device), iters=iters)
+        out = predict(model, sample.left[None].to(device), sample.right[None].to(device), iters=iters,
+                      scale=scale)
         elapsed += time.perf_counter() - t0
+        if max_trained_disp is not None:
+            work = out.aux.get("disp_work", out.disp)
+            n_beyond += int((work > max_trained_disp).sum())
+            n_pixels += work.numel()
         pred = out.disp[0, 0].float().cpu().numpy()
         scores = _score(sample, pred, chosen, max_disp)
         row = {"name": sample.name or str(i)}
@@ -110,7 +165,10 @@ def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: s
         "tables": aggregated,
         "aggregate": next(iter(aggregated.values())),
         "seconds_per_image": elapsed / len(per_image),
+        "scale": float(scale),
     }
+    if max_trained_disp is not None:
+        result["beyond_range"] = {"pixels": n_beyond, "of": n_pixels, "max_trained_disp": float(max_trained_disp)}
     if keep_predictions:
         result["predictions"] = preds
     return result

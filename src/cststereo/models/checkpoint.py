@@ -157,13 +157,103 @@ def read_checkpoint_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """
     path = resolve_checkpoint(path)
     if _kind(path) == "safetensors":
-        tensors, header = _read_safetensors(path)
+        header, n = _read_safetensors_header(path)
         meta = _parse_meta(path, header)
         if meta is not None:
             return meta
     else:
-        tensors = _read_torch(path)
-    return {"model": None, "config": None, "num_tensors": len(tensors)}
+        n = len(_read_torch(path))
+    return {"model": None, "config": None, "num_tensors": n}
+
+
+def _read_safetensors_header(path: Path) -> tuple[dict[str, str], int]:
+    """The metadata header and the number of tensors, without reading the tensors."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as fh:
+            return dict(fh.metadata() or {}), len(list(fh.keys()))
+    except Exception as exc:
+        raise FileFormatError(f"{path}: unreadable safetensors file ({exc})") from None
+
+
+# ---------------------------------------------------------------------- what a checkpoint was trained on
+def train_scale(meta: Mapping[str, Any] | None) -> float | None:
+    """The image scale a (self-)trained checkpoint was trained at, from its metadata, or None.
+
+    ``extra["train_scale"]`` when recorded; else, for a self-trained checkpoint, the ``scale``
+    option of its unlabelled datasets (``selftrain_config.datasets[*].kwargs.scale``; 1 for a
+    reader that takes a scale and was given none). None when unknown or when the datasets differ.
+    """
+    extra = (meta or {}).get("extra") or {}
+    if isinstance(extra.get("train_scale"), (int, float)):
+        return float(extra["train_scale"])
+    cfg = extra.get("selftrain_config")
+    if not isinstance(cfg, Mapping):
+        return None
+    from cststereo.data.registry import dataset_options
+
+    scales = set()
+    for spec in cfg.get("datasets") or ():
+        if not isinstance(spec, Mapping):
+            return None
+        kw = spec.get("kwargs") or {}
+        if isinstance(kw.get("scale"), (int, float)):
+            scales.add(float(kw["scale"]))
+            continue
+        try:
+            takes_scale = "scale" in dataset_options(str(spec.get("name")))
+        except KeyError:
+            return None
+        if takes_scale:
+            scales.add(1.0)
+    return scales.pop() if len(scales) == 1 else None
+
+
+def trained_disp_range(meta: Mapping[str, Any] | None, _depth: int = 0) -> tuple[float, float, str] | None:
+    """(lo, hi, what) px: the disparities the checkpoint's labelled training data covered, at the
+    network's working scale, or None when the metadata does not tell.
+
+    Known for supervised training on synthetic data (``train_config``: each dataset's preset
+    ``disp_range_at(width)``, widened by the augmentation's random rescaling). A self-trained
+    checkpoint learnt from its own pseudo-labels: the range of its ``init`` checkpoint is used.
+    """
+    extra = (meta or {}).get("extra") or {}
+    rng = extra.get("trained_disp_range")
+    if isinstance(rng, (list, tuple)) and len(rng) == 2:
+        return float(rng[0]), float(rng[1]), "recorded in the checkpoint"
+    tcfg = extra.get("train_config")
+    if isinstance(tcfg, Mapping) and tcfg.get("datasets"):
+        from cststereo.data.synthetic import get_preset
+
+        lo, hi, names = math.inf, -math.inf, []
+        for spec in tcfg["datasets"]:
+            if not isinstance(spec, Mapping) or spec.get("name") != "synthetic":
+                return None  # a labelled dataset whose range the metadata does not give
+            kw = spec.get("kwargs") or {}
+            try:
+                preset = get_preset(kw.get("preset", "source"))
+            except ConfigError:
+                return None
+            size = kw.get("size") or (128, 256)
+            a, b = preset.disp_range_at(int(size[1]))
+            lo, hi = min(lo, a), max(hi, b)
+            names.append(f"synthetic {preset.name!r} at {int(size[0])}x{int(size[1])} (HxW)")
+        aug = tcfg.get("augment") or {}
+        if isinstance(aug, Mapping):
+            lo *= 2.0 ** min(0.0, float(aug.get("min_log2_scale", 0.0) or 0.0))
+            hi *= 2.0 ** max(0.0, float(aug.get("max_log2_scale", 0.0) or 0.0))
+        return lo, hi, "supervised training on " + ", ".join(dict.fromkeys(names))
+    scfg = extra.get("selftrain_config")
+    if isinstance(scfg, Mapping) and scfg.get("init") and _depth < 4:
+        try:
+            init_meta = read_checkpoint_metadata(scfg["init"])
+        except (FileFormatError, OSError, ConfigError):
+            return None
+        found = trained_disp_range(init_meta, _depth + 1)
+        if found is not None:
+            return found[0], found[1], f"{found[2]} (the pretraining of its --init {scfg['init']})"
+    return None
 
 
 # ---------------------------------------------------------------------- key mapping and checks

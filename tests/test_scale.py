@@ -1,0 +1,175 @@
+"""The shared --scale option: predict/evaluate at a scale, outputs at the input size in input
+pixels; a self-trained checkpoint's train_scale as predict's default; the trained-range warning."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cststereo import io
+from cststereo.cli import main
+from cststereo.engine.evaluate import predict
+from cststereo.models import create_model, load_checkpoint, read_checkpoint_metadata, save_checkpoint
+from cststereo.models.checkpoint import train_scale, trained_disp_range
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+PAIR = "mb2001_tsukuba"  # 288x384 (HxW): even sides, so half size is exactly 144x192
+ITERS = "4"
+
+
+def _read(path):
+    return torch.from_numpy(io.read_image(path, dtype="float32")).permute(2, 0, 1)
+
+
+def test_the_real_pair_is_there():
+    assert (REAL / "left" / f"{PAIR}.png").is_file(), f"{REAL} must hold left/{PAIR}.png (the shared real pairs)"
+
+
+def test_predict_scale_keeps_input_size_and_input_pixels():
+    torch.manual_seed(0)
+    model = create_model("raft_stereo_tiny").eval()
+    left, right = torch.rand(1, 3, 64, 96) * 255, torch.rand(1, 3, 64, 96) * 255
+    out = predict(model, left, right, iters=2, scale=0.5)
+    assert out.disp.shape == (1, 1, 64, 96) and out.aux["disp_work"].shape == (1, 1, 32, 48)
+    assert out.aux["work_scale"] == 0.5 and len(out.disp_iters) == 2
+    # independently: the network on the half-size pair, brought back by hand
+    lh = F.interpolate(left, size=(32, 48), mode="bilinear", antialias=True, align_corners=False)
+    rh = F.interpolate(right, size=(32, 48), mode="bilinear", antialias=True, align_corners=False)
+    with torch.no_grad():
+        half = model(lh, rh, iters=2).disp
+    torch.testing.assert_close(out.aux["disp_work"], half)
+    up = F.interpolate(half, size=(64, 96), mode="bilinear", align_corners=False) * 2.0
+    torch.testing.assert_close(out.disp, up)
+    same = predict(model, left, right, iters=2, scale=1.0)
+    assert "disp_work" not in same.aux and same.disp.shape == (1, 1, 64, 96)
+
+
+def test_cli_scale_round_trip_on_a_real_pair(tmp_path, capsys):
+    lpath, rpath = REAL / "left" / f"{PAIR}.png", REAL / "right" / f"{PAIR}.png"
+    rc = main(["predict", "-c", "raft_stereo_tiny-synth", "--left", str(lpath), "--right", str(rpath),
+               "--out", str(tmp_path), "--scale", "0.5", "--iters", ITERS, "--threads", "1"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "288x384 (HxW), network at 144x192 (HxW) (--scale 0.5)" in printed
+    disp = io.read_pfm(tmp_path / f"{PAIR}.pfm")
+    assert disp.shape == (288, 384)  # the input size
+    # independent computation: the half-size pair as the dataset reader makes it (PIL images ->
+    # rescale_sample), the model on it directly, without predict()
+    from cststereo.data.registry import build_dataset
+
+    ds = build_dataset("folder", root=str(REAL), scale=0.5)
+    sample = next(ds[i] for i in range(len(ds)) if ds[i].name == PAIR)
+    assert sample.left.shape[-2:] == (144, 192)
+    model = load_checkpoint("raft_stereo_tiny-synth")
+    with torch.no_grad():
+        half = model(sample.left[None], sample.right[None], iters=int(ITERS)).disp[0, 0].numpy()
+    half = np.clip(half, 0, None)  # predict writes negative disparities as 0
+    # the full-size output averaged over 2x2 blocks is twice the half-size prediction
+    blocks = disp.reshape(144, 2, 192, 2).mean(axis=(1, 3))
+    ratio = np.median(blocks[half > 1] / half[half > 1])
+    assert ratio == pytest.approx(2.0, abs=0.02)
+    assert np.mean(np.abs(blocks - 2 * half)) < 0.1 * np.mean(2 * half)
+    # and not what the model gives at the stored size (the option really changed something)
+    rc = main(["predict", "-c", "raft_stereo_tiny-synth", "--left", str(lpath), "--right", str(rpath),
+               "--out", str(tmp_path / "full"), "--iters", ITERS, "--threads", "1"])
+    assert rc == 0
+    assert np.mean(np.abs(io.read_pfm(tmp_path / "full" / f"{PAIR}.pfm") - disp)) > 0.5
+
+
+def _selftrained_checkpoint(path, *, scale, init="raft_stereo_tiny-synth", extra=None):
+    torch.manual_seed(0)
+    spec = {"name": "folder", "kwargs": {"root": "somewhere", "scale": scale}, "weight": 1.0}
+    meta = {"selftrain_config": {"init": init, "datasets": [spec]}, **(extra or {})}
+    save_checkpoint(path, load_checkpoint("raft_stereo_tiny-synth"), step=3, extra=meta)
+    return path
+
+
+def test_train_scale_and_range_from_metadata(tmp_path):
+    shipped = read_checkpoint_metadata("raft_stereo_tiny-synth")
+    assert train_scale(shipped) is None  # supervised on synthetic data: no image scale
+    lo, hi, what = trained_disp_range(shipped)
+    # synthetic 'source' at 256 px wide: 1..40 px, widened by the +-0.2 log2 rescaling of the augmentation
+    assert lo == pytest.approx(2 ** -0.2) and hi == pytest.approx(40 * 2 ** 0.2) and "source" in what
+    ck = _selftrained_checkpoint(tmp_path / "st.safetensors", scale=0.5)
+    meta = read_checkpoint_metadata(ck)
+    assert train_scale(meta) == 0.5
+    assert trained_disp_range(meta)[:2] == (lo, hi)  # from the pretraining of its --init
+    assert train_scale({"extra": {"train_scale": 0.25}}) == 0.25
+    assert trained_disp_range({"extra": {}}) is None
+
+
+def test_predict_uses_the_checkpoint_train_scale_and_says_so(tmp_path, capsys):
+    ck = _selftrained_checkpoint(tmp_path / "st.safetensors", scale=0.5)
+    lpath, rpath = REAL / "left" / f"{PAIR}.png", REAL / "right" / f"{PAIR}.png"
+    args = ["predict", "-c", str(ck), "--left", str(lpath), "--right", str(rpath), "--iters", "2", "--threads", "1"]
+    assert main(args + ["--out", str(tmp_path / "default")]) == 0
+    out = capsys.readouterr().out
+    assert "using --scale 0.5" in out and "train_scale" in out
+    assert main(args + ["--out", str(tmp_path / "explicit"), "--scale", "0.5"]) == 0
+    assert "using --scale" not in capsys.readouterr().out
+    np.testing.assert_array_equal(io.read_pfm(tmp_path / "default" / f"{PAIR}.pfm"),
+                                  io.read_pfm(tmp_path / "explicit" / f"{PAIR}.pfm"))
+
+
+def test_warning_names_the_share_beyond_the_trained_range(tmp_path, capsys):
+    lpath, rpath = REAL / "left" / f"{PAIR}.png", REAL / "right" / f"{PAIR}.png"
+    # a checkpoint that says it was trained on 0..3 px: most of tsukuba lies beyond at scale 1
+    ck = tmp_path / "narrow.safetensors"
+    save_checkpoint(ck, load_checkpoint("raft_stereo_tiny-synth"), extra={"trained_disp_range": [0.0, 3.0]})
+    assert main(["predict", "-c", str(ck), "--left", str(lpath), "--right", str(rpath), "--iters", "2",
+                 "--out", str(tmp_path / "p"), "--threads", "1"]) == 0
+    err = capsys.readouterr().err
+    disp = io.read_pfm(tmp_path / "p" / f"{PAIR}.pfm")
+    share = 100 * np.mean(disp > 3.0)  # at scale 1 the working scale is the input's
+    assert share > 5 and f"{share:.1f} % of the predicted pixels have a disparity above 3.0 px" in err
+    assert "smaller --scale" in err
+    # a checkpoint whose range is unknown: no warning
+    plain = tmp_path / "plain.safetensors"
+    save_checkpoint(plain, create_model("raft_stereo_tiny"))
+    assert main(["predict", "-c", str(plain), "--left", str(lpath), "--right", str(rpath), "--iters", "2",
+                 "--out", str(tmp_path / "q"), "--threads", "1"]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_evaluate_scale_scores_at_the_dataset_size(tmp_path, capsys):
+    from cststereo.data.synthetic import write_dataset
+
+    write_dataset(tmp_path / "pairs", "source", n=1, size=(64, 128), seed=0, progress=False)
+    out = tmp_path / "ev"
+    assert main(["evaluate", "-c", "raft_stereo_tiny-synth", "--dataset", "folder", "--root", str(tmp_path / "pairs"),
+                 "--scale", "0.5", "--iters", "2", "--out", str(out), "--save-predictions", "--no-progress",
+                 "--threads", "1"]) == 0
+    assert "--scale 0.5" in capsys.readouterr().out
+    res = json.loads((out / "metrics.json").read_text())
+    assert res["scale"] == 0.5 and res["beyond_range"]["of"] == 32 * 64
+    pred = io.read_pfm(out / "predictions" / "000000.pfm")
+    assert pred.shape == (64, 128)
+    from cststereo.metrics import disparity_metrics
+
+    gt, valid = io.read_disparity(tmp_path / "pairs" / "disp" / "000000.pfm")
+    assert disparity_metrics(pred, gt, valid)["epe"] == pytest.approx(res["per_image"][0]["all"]["epe"], rel=1e-6)
+
+
+def test_selftrain_scale_is_recorded_and_bad_values_are_refused(tmp_path, capsys):
+    root = tmp_path / "unlab"
+    for side in ("left", "right"):
+        (root / side).mkdir(parents=True)
+        for name in ("a", "b"):
+            img = np.asarray(io.read_image(REAL / side / f"{PAIR}.png"))
+            io.write_image(root / side / f"{name}.png", img)
+    out = tmp_path / "run"
+    rc = main(["selftrain", "--init", "raft_stereo_tiny-synth", "--unlabelled", "folder", "--root", str(root),
+               "--data", "labels=false", "--scale", "0.25", "--out", str(out), "--no-progress", "--threads", "1",
+               "--set", "steps=1", "--set", "batch_size=1", "--set", "crop=[48,64]", "--set", "train_iters=2",
+               "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "select=last", "--set", "save_every=1"])
+    assert rc == 0, capsys.readouterr().err
+    assert train_scale(read_checkpoint_metadata(out / "student.safetensors")) == 0.25
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["predict", "--scale", "0", "-c", "x", "--left", "l", "--right", "r", "--out", "o"])
+    assert "--scale: must be a number > 0" in capsys.readouterr().err
+    assert main(["selftrain", "--preset", "tiny-target", "--scale", "0.5", "--out", str(tmp_path / "r2"),
+                 "--print-config"]) == 1
+    assert "none of the unlabelled datasets (synthetic) has a scale option" in capsys.readouterr().err
