@@ -1,0 +1,102 @@
+"""predict's outputs explain themselves: a colour bar with units and range, one colour range per
+run (--vmax), confidence PNGs that say what white means, negative disparities written as 0."""
+import numpy as np
+import pytest
+
+from cststereo import io
+from cststereo.cli import main
+from cststereo.data.synthetic import write_dataset
+
+H, W = 48, 80
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("outputs")
+    write_dataset(root / "pairs", "source", n=2, size=(H, W), seed=3, progress=False)
+    return root
+
+
+def _predict(root, out, *extra):
+    return main(["predict", "-c", "raft_stereo_tiny-synth", "--left", str(root / "pairs" / "left"),
+                 "--right", str(root / "pairs" / "right"), "--out", str(out), "--iters", "3",
+                 "--no-progress", "--threads", "1", *extra])
+
+
+def _png(path):
+    return io.read_image(path)  # H,W,3 uint8
+
+
+def test_colour_png_has_a_bar_and_one_range_per_run(pairs, capsys):
+    out = pairs / "pred"
+    assert _predict(pairs, out) == 0
+    printed = capsys.readouterr().out
+    names = sorted(p.stem for p in out.glob("*.pfm"))
+    assert names == ["000000", "000001"]
+    disps = {n: io.read_pfm(out / f"{n}.pfm") for n in names}
+    run_max = max(float(d.max()) for d in disps.values())
+    assert f"colour PNGs: disparity 0..{run_max:.1f} px" in printed
+    for n, d in disps.items():
+        assert d.min() >= 0  # negatives are written as 0
+        img = _png(out / f"{n}.png")
+        # the map at the top left, a bar below it, padded to a width the text fits in
+        assert img.shape == (H + io.COLOUR_BAR_HEIGHT, max(W, io.COLOUR_BAR_MIN_WIDTH), 3)
+        # the map's colours use the run's range, not the image's own
+        np.testing.assert_array_equal(img[:H, :W], io.colorize_disparity(d, 0.0, run_max))
+        # the bar runs from the lowest colour on the left to the highest on the right
+        row = img[H + 4 + 5]
+        assert tuple(row[8]) == tuple(io.colorize_disparity(np.zeros((1, 1)), 0, 1)[0, 0])
+        assert tuple(row[img.shape[1] - 9]) == tuple(io.colorize_disparity(np.ones((1, 1)), 0, 1)[0, 0])
+        # text (range and "disparity [px]") below the bar: dark pixels in the label rows
+        assert (img[H + 16:, :, :].max(axis=2) < 100).sum() > 50
+    # equal disparities get equal colours across the two images of the folder
+    lo_img = min(disps, key=lambda n: disps[n].max())
+    assert disps[lo_img].max() < run_max  # so per-image ranges would have differed
+    brightest = tuple(io.colorize_disparity(np.ones((1, 1)), 0, 1)[0, 0])
+    top = _png(out / f"{lo_img}.png")[:H, :W].reshape(-1, 3)
+    assert brightest not in {tuple(c) for c in top}
+
+
+def test_fixed_vmax_gives_identical_colours_across_images(pairs, capsys):
+    out = pairs / "pred_vmax"
+    assert _predict(pairs, out, "--vmax", "5") == 0
+    assert "colour PNGs: disparity 0..5.0 px (--vmax)" in capsys.readouterr().out
+    for n in ("000000", "000001"):
+        d = io.read_pfm(out / f"{n}.pfm")
+        np.testing.assert_array_equal(_png(out / f"{n}.png")[:H, :W], io.colorize_disparity(d, 0.0, 5.0))
+    # a pixel of disparity v has the same colour in both images
+    a, b = (io.read_pfm(out / f"{n}.pfm") for n in ("000000", "000001"))
+    ia, ib = (_png(out / f"{n}.png")[:H, :W] for n in ("000000", "000001"))
+    ka = np.round(a * 255 / 5).astype(int)
+    kb = np.round(b * 255 / 5).astype(int)
+    common = np.intersect1d(ka[a < 5], kb[b < 5])
+    assert common.size > 3
+    for k in common[:10]:
+        ca = ia[ka == k][0]
+        cb = ib[kb == k][0]
+        np.testing.assert_array_equal(ca, cb)
+
+
+def test_confidence_pngs_say_what_white_means(pairs):
+    out = pairs / "pred_conf"
+    root = pairs / "pairs"
+    assert main(["predict", "-c", "raft_stereo_tiny-synth", "--left", str(root / "left" / "000000.png"),
+                 "--right", str(root / "right" / "000000.png"), "--out", str(out), "--iters", "3",
+                 "--confidence", "--threads", "1"]) == 0
+    for key in ("w_rc", "w_ic", "w_soft"):
+        w = io.read_pfm(out / f"000000_{key}.pfm")
+        img = _png(out / f"000000_{key}.png")
+        assert img.shape == (H + io.COLOUR_BAR_HEIGHT, max(W, io.COLOUR_BAR_MIN_WIDTH), 3)
+        # grey: white = 1 (trusted), black = 0
+        np.testing.assert_array_equal(img[:H, :W, 0], np.round(np.clip(w, 0, 1) * 255).astype(np.uint8))
+        row = img[H + 4 + 5]
+        assert tuple(row[8]) == (0, 0, 0) and tuple(row[img.shape[1] - 9]) == (255, 255, 255)
+        assert (img[H + 16:].max(axis=2) < 100).sum() > 50  # the "0 rejected / 1 trusted" text
+
+
+def test_help_documents_the_negative_rule_and_the_colour_range(capsys):
+    with pytest.raises(SystemExit):
+        main(["predict", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "Negative disparities" in text and "are written as 0 in the PFM, PNG and KITTI outputs" in text
+    assert "not per image" in text and "HxW" in text
