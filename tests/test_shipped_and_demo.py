@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from cststereo import io
+from cststereo import baselines, io
 from cststereo.data.registry import build_dataset
+from cststereo.engine.demo import REAL_DEMO
 from cststereo.engine.evaluate import evaluate
 from cststereo.metrics import disparity_metrics
 from cststereo.models import create_model, load_checkpoint, read_checkpoint_metadata, resolve_checkpoint
@@ -50,35 +51,79 @@ def test_demo_quick_writes_report_json_and_predictions(quick_demo):
     out = quick_demo
     res = json.loads((out / "metrics.json").read_text())
     keys = {"epe", "d1", "bad1", "bad2", "bad3", "bad4", "rmse"}
-    for phase in ("before", "after"):
-        for data in ("motorcycle", "synthetic_target"):
+    for phase in ("before", "after", "after_teacher"):
+        for data in ("real_test", "motorcycle"):
             assert keys <= set(res[phase][data]), (phase, data)
-    conf = res["confidence"]["motorcycle"]
+    if baselines.have_opencv():  # make installs it; SGBM sits beside the networks in the table
+        assert keys <= set(res["sgbm"]["real_test"]) and keys <= set(res["sgbm"]["motorcycle"])
+    per_scene = res["per_scene_epe"]["real_test"]
+    assert len(per_scene["before"]) == 7 and set(per_scene["before"]) == set(per_scene["after"])
+    assert np.mean(list(per_scene["before"].values())) == pytest.approx(res["before"]["real_test"]["epe"])
+    conf = res["confidence"]["real_test"]
     for name in ("w_rc", "w_ic", "w_soft", "lrc", "dde", "random", "oracle"):
         assert {"ause", "keep50_epe"} <= set(conf[name]), name
     assert conf["oracle"]["ause"] == 0.0 and conf["oracle"]["keep50_epe"] <= conf["random"]["keep50_epe"]
     assert res["steps"] == 12 and res["seconds"] > 0 and "config" in res and "250x370" in res["resolution"]
+    assert res["main_set"] == "real_test" and "best_student.safetensors" in res["keep"]
+    assert res["selected_is_start"] == (res["selected_step"] == 0)
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") >= 4 and "Before and after" in html
-    assert "sparsification" in (out / "report.md").read_text()
+    assert html.count("data:image/png;base64,") >= 5 and "Before and after" in html and "SGBM" in html
+    md = (out / "report.md").read_text()
+    assert "sparsification" in md and "The checkpoint to keep" in md and "per_scene_real_test.png" in md
+    # the label-free choice: the lowest select_score of the run's log
+    log = [json.loads(x) for x in open(out / "selftrain" / "log.jsonl")]
+    scores = {r["step"]: r["select_score"] for r in log if "select_score" in r}
+    assert res["selected_step"] == min(scores, key=scores.get) and 0 in scores
 
 
 def test_demo_metrics_recompute_from_predictions_and_gt(quick_demo):
     res = json.loads((quick_demo / "metrics.json").read_text())
     s = build_dataset("motorcycle", scale=0.5)[0]
     gt, valid = s.disp[0].numpy(), s.valid[0].numpy()
+    pred_dir = quick_demo / "predictions" / "motorcycle"
     for phase in ("before", "after"):
-        pred = io.read_pfm(quick_demo / "predictions" / f"motorcycle_{phase}.pfm")
+        pred = io.read_pfm(pred_dir / f"{s.name}_{phase}.pfm")
         assert pred.shape == gt.shape == (250, 370)
         m = disparity_metrics(pred, gt, valid)
         for k in ("epe", "d1", "bad2", "rmse"):
             assert m[k] == pytest.approx(res[phase]["motorcycle"][k], rel=1e-6, abs=1e-9), (phase, k)
-    same = np.array_equal(io.read_pfm(quick_demo / "predictions" / "motorcycle_before.pfm"),
-                          io.read_pfm(quick_demo / "predictions" / "motorcycle_after.pfm"))
-    assert same == (res["selected_step"] == 0)  # "after" is the checkpoint chosen on synthetic held-out data
-    teacher = io.read_pfm(quick_demo / "predictions" / "motorcycle_after_teacher.pfm")
+    same = np.array_equal(io.read_pfm(pred_dir / f"{s.name}_before.pfm"), io.read_pfm(pred_dir / f"{s.name}_after.pfm"))
+    assert same == (res["selected_step"] == 0)  # "after" is the checkpoint chosen without labels
+    teacher = io.read_pfm(pred_dir / f"{s.name}_after_teacher.pfm")
     m = disparity_metrics(teacher, gt, valid)
     assert m["epe"] == pytest.approx(res["after_teacher"]["motorcycle"]["epe"], rel=1e-6)
+    # the held-out real scenes: recomputed from the shipped GT
+    test = build_dataset("folder", root=str(REAL_DEMO / "test"))
+    rows = []
+    for i in range(len(test)):
+        t = test[i]
+        pred = io.read_pfm(quick_demo / "predictions" / "real_test" / f"{t.name}_after.pfm")
+        rows.append(disparity_metrics(pred, t.disp[0].numpy(), t.valid[0].numpy()))
+    assert np.mean([r["bad2"] for r in rows]) == pytest.approx(res["after"]["real_test"]["bad2"], rel=1e-6)
+
+
+def test_shipped_real_scenes_match_the_source_folder():
+    """The half-size scenes in the package equal the 27-scene folder at scale 0.5 (and carry citations)."""
+    import json as _json
+    from pathlib import Path
+
+    real = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+    assert "Scharstein" in (REAL_DEMO / "SOURCES.md").read_text()
+    shipped = build_dataset("folder", root=str(REAL_DEMO / "test"))
+    test_split = _json.loads((real / "splits.json").read_text())["test"]
+    assert [shipped[i].name for i in range(len(shipped))] == sorted(test_split)
+    unl = build_dataset("folder", root=str(REAL_DEMO / "unlabelled"))
+    train_split = set(_json.loads((real / "splits.json").read_text())["train"])
+    assert len(unl) == 8 and {unl[i].name for i in range(len(unl))} <= train_split
+    assert not (REAL_DEMO / "unlabelled" / "disp").exists()  # no labels ship for the training scenes
+    ref = build_dataset("folder", root=str(real), split="test", scale=0.5)
+    for i in range(len(ref)):
+        a, b = shipped[[shipped[j].name for j in range(len(shipped))].index(ref[i].name)], ref[i]
+        assert a.size == b.size
+        assert float((a.left - b.left).abs().max()) <= 0.5 + 1e-4  # 8-bit rounding only
+        m = a.valid[0]
+        assert torch.equal(m, b.valid[0])
+        assert float((a.disp[0][m] - b.disp[0][m]).abs().max()) <= 1 / 256  # 16-bit PNG quantisation
 
 
 def test_demo_on_user_pairs_with_and_without_gt(tmp_path):
@@ -87,16 +132,16 @@ def test_demo_on_user_pairs_with_and_without_gt(tmp_path):
 
     write_dataset(tmp_path / "mine", "target_weak", n=2, size=(128, 256), seed=3, progress=False)
     common = ["--left", str(tmp_path / "mine" / "left"), "--right", str(tmp_path / "mine" / "right"),
-              "--steps", "2", "--set", "target_train=2", "--set", "target_test=1", "--set", "target_size=[128,256]",
-              "--no-progress"]
+              "--steps", "2", "--set", "select_images=1", "--no-progress"]
     assert main(["demo", "--out", str(tmp_path / "with_gt"), "--gt", str(tmp_path / "mine" / "disp"), *common]) == 0
     res = json.loads((tmp_path / "with_gt" / "metrics.json").read_text())
-    assert {"user_pairs", "synthetic_target"} <= set(res["before"]) and "user_pairs" in res["confidence"]
+    assert {"user_pairs", "real_test"} <= set(res["before"]) and "user_pairs" in res["confidence"]
+    assert res["main_set"] == "user_pairs" and res["teacher_input"] == "crop"
     gt, valid = io.read_disparity(tmp_path / "mine" / "disp" / "000001.pfm")
-    pred = io.read_pfm(tmp_path / "with_gt" / "predictions" / "000001_before.pfm")
+    pred = io.read_pfm(tmp_path / "with_gt" / "predictions" / "user_pairs" / "000001_before.pfm")
     assert pred.shape == gt.shape
     assert main(["demo", "--out", str(tmp_path / "no_gt"), *common]) == 0
     res = json.loads((tmp_path / "no_gt" / "metrics.json").read_text())
-    assert set(res["before"]) == {"synthetic_target"} and res["confidence"] == {}
-    assert (tmp_path / "no_gt" / "predictions" / "000000_after.pfm").exists()
+    assert set(res["before"]) == {"real_test"}
+    assert (tmp_path / "no_gt" / "predictions" / "user_pairs" / "000000_after.pfm").exists()
     assert (tmp_path / "no_gt" / "report.html").exists()

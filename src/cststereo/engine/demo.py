@@ -1,43 +1,44 @@
-"""The main job: evaluate the shipped model, self-train it with CST on unlabelled target images,
-evaluate again, and write a report a person can read.
+"""The main job: evaluate the shipped model, self-train it with CST on unlabelled REAL images,
+evaluate again next to the classical SGBM baseline, and write a report a person can read.
 
-Real target data: the Middlebury 2014 Motorcycle pair bundled in scikit-image (its GT is used
-for evaluation only, never for training or for choosing steps), or the user's own pairs. A
-synthetic target domain supplies more unlabelled training pairs and a held-out labelled set on
-which the self-trained checkpoint is chosen (the unsupervised-with-respect-to-the-real-data
-criterion the issue asks for).
+Default data (all offline, inside the package): real Middlebury scenes at half size
+(``assets/real_demo``: ``unlabelled/`` scenes of the project's ``train`` split, images only, used for
+self-training; ``test/`` 7 held-out scenes of other scene families, with ground truth, used for
+evaluation only) and the Middlebury 2014 Motorcycle pair bundled with scikit-image (self-trained on
+without its GT, evaluated with it). With ``left``/``right`` the job runs on the user's own pairs.
+
+No label is used to train or to choose: the student is the checkpoint with the lowest label-free
+score (:mod:`cststereo.selftrain.selection`) on the unlabelled images themselves.
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from cststereo.config import to_dict
 from cststereo.engine.batches import DatasetSpec
+from cststereo.io import write_json
 
 METRIC_KEYS = ("epe", "d1", "bad1", "bad2", "bad3", "bad4", "rmse", "n_pixels")
+REAL_DEMO = Path(__file__).resolve().parents[1] / "assets" / "real_demo"
 
 
 @dataclass(frozen=True)
 class DemoConfig:
     checkpoint: str = "raft_stereo_tiny-synth"
-    real_scale: float = 0.5  # Motorcycle: 500x741 -> 250x370, the scale the shipped model suits
-    left: tuple[str, ...] = ()  # user pairs instead of Motorcycle
+    real_scale: float = 0.5  # Motorcycle 500x741 -> 250x370; the user's pairs: their scale
+    left: tuple[str, ...] = ()  # user pairs instead of the bundled scenes
     right: tuple[str, ...] = ()
     gt: tuple[str, ...] = ()
-    target_preset: str = "target_real"
-    target_size: tuple[int, int] = (160, 320)
-    target_train: int = 48
-    target_test: int = 16
-    real_weight: float = 0.5  # share of the self-training batches drawn from the real pairs
+    unlabelled: int = 8  # bundled unlabelled real scenes to self-train on (at most 8)
     steps: int = 240
-    val_every: int = 40
+    check_every: int = 40  # label-free selection score every N steps
+    select_images: int = 8
     batch_size: int = 4
     crop: tuple[int, int] = (96, 192)
     lr: float = 1e-4
@@ -46,33 +47,19 @@ class DemoConfig:
     scales: tuple[float, ...] = (1.5, 1.0, 0.75)
     mode: str = "soft"
     filter: str = "both"
+    # "auto": full-image teacher with its cache on the bundled half-size scenes, the teacher on the
+    # crops for the user's pairs (a step then costs the same whatever the number and size of images)
+    teacher_input: Literal["auto", "full", "crop"] = "auto"
+    sgbm: bool = True  # compare with OpenCV SGBM when opencv-python-headless is installed
     seed: int = 0
     device: str = "cpu"
 
 
-QUICK = dict(target_train=6, target_test=3, steps=12, val_every=6, target_size=(128, 256))
+QUICK = dict(steps=12, check_every=6, select_images=2, unlabelled=2)
 
 
 def _metrics(m: dict) -> dict:
     return {k: m[k] for k in METRIC_KEYS if k in m}
-
-
-def _real_specs(cfg: DemoConfig) -> tuple[DatasetSpec, str]:
-    if cfg.left:
-        kw = {"left": list(cfg.left), "right": list(cfg.right), "scale": cfg.real_scale}
-        if cfg.gt:
-            kw["gt"] = list(cfg.gt)
-        return DatasetSpec("pairs", kw), "user_pairs"
-    return DatasetSpec("motorcycle", {"scale": cfg.real_scale}), "motorcycle"
-
-
-def _synth_specs(cfg: DemoConfig) -> tuple[DatasetSpec, DatasetSpec]:
-    size = list(cfg.target_size)
-    train = DatasetSpec("synthetic", {"preset": cfg.target_preset, "n": cfg.target_train, "size": size,
-                                      "seed": 1000 + cfg.seed})
-    test = DatasetSpec("synthetic", {"preset": cfg.target_preset, "n": cfg.target_test, "size": size,
-                                     "seed": 5000})
-    return train, test
 
 
 def _save_pred(path: Path, arr: np.ndarray) -> None:
@@ -82,10 +69,55 @@ def _save_pred(path: Path, arr: np.ndarray) -> None:
     write_pfm(path, arr.astype(np.float32))
 
 
+def _datasets(cfg: DemoConfig):
+    """(evaluation sets {key: dataset}, unlabelled DatasetSpecs, the key of the main set)."""
+    from cststereo.data.registry import build_dataset
+
+    test = build_dataset("folder", root=str(REAL_DEMO / "test"))
+    if cfg.left:
+        kw: dict[str, Any] = {"left": list(cfg.left), "right": list(cfg.right), "scale": cfg.real_scale}
+        unl = [DatasetSpec("pairs", dict(kw))]
+        evals = {}
+        if cfg.gt:
+            evals["user_pairs"] = build_dataset("pairs", **kw, gt=list(cfg.gt))
+        evals["real_test"] = test
+        return evals, unl, ("user_pairs" if cfg.gt else "real_test")
+    if not 0 <= cfg.unlabelled <= 8:
+        raise ValueError(f"unlabelled must be in 0..8 (bundled scenes), got {cfg.unlabelled}")
+    unl = [DatasetSpec("motorcycle", {"scale": cfg.real_scale})]
+    if cfg.unlabelled:
+        unl.insert(0, DatasetSpec("folder", {"root": str(REAL_DEMO / "unlabelled"), "limit": cfg.unlabelled}))
+    evals = {"real_test": test, "motorcycle": build_dataset("motorcycle", scale=cfg.real_scale)}
+    return evals, unl, "real_test"
+
+
+def _sgbm_scores(evals: dict, enabled: bool) -> tuple[dict, dict, str]:
+    """SGBM metrics and per-scene EPE on every labelled evaluation set (or a note why not)."""
+    from cststereo import metrics as M
+    from cststereo.baselines import have_opencv, sgbm_sample
+
+    if not enabled:
+        return {}, {}, "SGBM comparison switched off (sgbm=false)"
+    if not have_opencv():
+        return {}, {}, "SGBM not shown: pip install opencv-python-headless (make demo installs it)"
+    scores, per_scene = {}, {}
+    for key, ds in evals.items():
+        rows = []
+        for i in range(len(ds)):
+            s = ds[i]
+            gt = s.disp[0].numpy()
+            rows.append(M.disparity_metrics(sgbm_sample(s), gt, s.valid[0].numpy() & np.isfinite(gt)))
+            per_scene.setdefault(key, {})[s.name] = rows[-1]["epe"]
+        scores[key] = _metrics(M.aggregate(rows, "per_image"))
+    return scores, per_scene, ("OpenCV SGBM 3-way, block 5, numDisparities from each scene's GT range "
+                               "(SGBM is given the range; the networks are not), holes filled from the "
+                               "background side")
+
+
 def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """Run the whole job; returns the metrics.json content (also written to ``out_dir``)."""
     from cststereo.engine.confidence import evaluate_confidence
-    from cststereo.engine.evaluate import evaluate
+    from cststereo.engine.evaluate import evaluate, predict
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
     from cststereo.models import load_checkpoint, resolve_checkpoint
     from cststereo.selftrain.teacher import FilterConfig
@@ -94,82 +126,98 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    real_spec, real_key = _real_specs(cfg)
-    train_spec, test_spec = _synth_specs(cfg)
-    real_eval = real_spec.build()
-    has_gt = real_eval[0].disp is not None
-    synth_test = test_spec.build()
+    evals, unl_specs, main_key = _datasets(cfg)
     model = load_checkpoint(cfg.checkpoint, device=cfg.device)
     say = (lambda s: print(s, flush=True)) if progress else (lambda s: None)
-
-    first_pred: dict[str, np.ndarray] = {}  # tag -> prediction of the first real pair (for the report)
+    first_pred: dict[str, np.ndarray] = {}  # tag -> prediction of the main set's first pair
+    per_scene: dict[str, dict[str, dict[str, float]]] = {}  # set -> model -> scene -> EPE
 
     def score(m, tag: str) -> dict[str, dict]:
         res: dict[str, dict] = {}
-        if has_gt:
-            r = evaluate(m, real_eval, benchmark=None, device=cfg.device, progress=False, keep_predictions=True)
-            res[real_key] = _metrics(r["tables"]["all"])
-            preds = list(r["predictions"].items())
-        else:
-            from cststereo.engine.evaluate import predict
-
-            preds = [(s.name, predict(m, s.left[None].to(cfg.device), s.right[None].to(cfg.device)).disp[0, 0].cpu().numpy())
-                     for s in (real_eval[i] for i in range(len(real_eval)))]
-        for name, pred in preds:
-            stem = name.lower() if real_key == "motorcycle" else name
-            _save_pred(out / "predictions" / f"{stem}_{tag}.pfm", pred)
-        first_pred[tag] = preds[0][1]
-        r = evaluate(m, synth_test, benchmark=None, device=cfg.device, progress=False)
-        res["synthetic_target"] = _metrics(r["tables"]["all"])
+        for key, ds in evals.items():
+            r = evaluate(m, ds, benchmark=None, device=cfg.device, progress=False, keep_predictions=True)
+            res[key] = _metrics(r["tables"]["all"])
+            per_scene.setdefault(key, {})[tag] = {row["name"]: row["all"]["epe"] for row in r["per_image"]}
+            for name, pred in r["predictions"].items():
+                _save_pred(out / "predictions" / key / f"{name}_{tag}.pfm", pred)
+            if key == main_key:
+                first_pred[tag] = next(iter(r["predictions"].values()))
+        if cfg.left and not cfg.gt:  # the user's pairs without GT: predictions only
+            ds = DatasetSpec("pairs", {"left": list(cfg.left), "right": list(cfg.right),
+                                       "scale": cfg.real_scale}).build()
+            for i in range(len(ds)):
+                s = ds[i]
+                d = predict(m, s.left[None].to(cfg.device), s.right[None].to(cfg.device)).disp[0, 0]
+                _save_pred(out / "predictions" / "user_pairs" / f"{s.name}_{tag}.pfm", d.cpu().numpy())
         return res
 
-    say(f"[1/4] evaluating {cfg.checkpoint} before self-training")
+    say(f"[1/4] evaluating {cfg.checkpoint} and SGBM before self-training")
     before = score(model, "before")
+    sgbm, sgbm_scenes, sgbm_note = _sgbm_scores(evals, cfg.sgbm)
+    for key, scenes in sgbm_scenes.items():
+        per_scene[key]["sgbm"] = scenes
     filt = FilterConfig(scales=cfg.scales, mode=cfg.mode, filter=cfg.filter)
-    confidence = {}
-    conf_curves = {}
-    if has_gt:
-        say("[2/4] ranking quality of the pseudo-label weights on the pretrained teacher")
-        c = evaluate_confidence(model, real_eval, cfg=filt, device=cfg.device, progress=False)
-        confidence[real_key] = {k: {"ause": v["ause"], "keep50_epe": v.get("keep50_epe"), "auc": v["auc"]}
-                                for k, v in c["filters"].items()}
-        conf_curves = c["curves"]
-    say(f"[3/4] self-training for {cfg.steps} steps on unlabelled target images")
+    say("[2/4] ranking quality of the pseudo-label weights on the pretrained teacher")
+    confidence, conf_curves = {}, {}
+    for key, ds in evals.items():
+        c = evaluate_confidence(model, ds, cfg=filt, device=cfg.device, progress=False)
+        confidence[key] = {k: {"ause": v["ause"], "keep50_epe": v.get("keep50_epe"), "auc": v["auc"]}
+                           for k, v in c["filters"].items()}
+        if key == main_key:
+            conf_curves = c["curves"]
+    teacher_input = cfg.teacher_input if cfg.teacher_input != "auto" else ("crop" if cfg.left else "full")
+    say(f"[3/4] self-training for {cfg.steps} steps on the unlabelled real images "
+        f"(teacher on the {'crops' if teacher_input == 'crop' else 'full images, cached'})")
     st_cfg = SelfTrainConfig(
-        init=str(resolve_checkpoint(cfg.checkpoint)),
-        datasets=(DatasetSpec(real_spec.name, real_spec.kwargs, cfg.real_weight),
-                  DatasetSpec(train_spec.name, train_spec.kwargs, 1.0 - cfg.real_weight)),
-        val_dataset=test_spec, val_every=cfg.val_every, select="val", batch_size=cfg.batch_size,
+        init=str(resolve_checkpoint(cfg.checkpoint)), datasets=tuple(unl_specs), select="unsupervised",
+        select_images=cfg.select_images, select_every=cfg.check_every, batch_size=cfg.batch_size,
         crop=cfg.crop, steps=cfg.steps, lr=cfg.lr, filters=filt, ema_every=cfg.ema_every,
-        ema_decay=cfg.ema_decay, seed=cfg.seed, save_every=cfg.val_every, log_every=5, device=cfg.device)
+        ema_decay=cfg.ema_decay, teacher_input=teacher_input, seed=cfg.seed, save_every=cfg.check_every,
+        log_every=5, device=cfg.device)
     run_dir = out / "selftrain"
     paths = selftrain(st_cfg, run_dir, progress=progress, tensorboard=False)
-    best_meta = json.loads((run_dir / "best_student.json").read_text())
-    say(f"[4/4] evaluating the self-trained student (step {best_meta['step']}, chosen on the synthetic "
-        "target's held-out set) and the final teacher")
+    import json
+
+    best = json.loads((run_dir / "best_student.json").read_text())
+    say(f"[4/4] evaluating the chosen student (step {best['step']}) and the final teacher")
     after = score(load_checkpoint(paths["best_student"], device=cfg.device), "after")
     after_teacher = score(load_checkpoint(paths["teacher"], device=cfg.device), "after_teacher")
+    unchanged = best["step"] == 0
+    keep = ("selftrain/best_student.safetensors is the unchanged pretrained model: no self-trained "
+            "checkpoint scored better on the label-free criterion, so keep using "
+            f"{cfg.checkpoint}" if unchanged else
+            f"selftrain/best_student.safetensors (the student of step {best['step']}, lowest label-free "
+            "score on the unlabelled images); use it with `cststereo predict -c OUT/selftrain/"
+            "best_student.safetensors`")
     result = {
-        "before": before, "after": after, "after_teacher": after_teacher, "confidence": confidence,
-        "steps": cfg.steps, "selected_step": best_meta["step"], "seconds": time.time() - t_start,
-        "resolution": _resolution(real_eval, cfg, real_key),
-        "selection": "student checkpoint with the lowest EPE on the held-out synthetic target set "
-                     "(validated every val_every steps, step 0 included); real GT never used",
+        "before": before, "after": after, "after_teacher": after_teacher, "sgbm": sgbm,
+        "sgbm_settings": sgbm_note, "per_scene_epe": per_scene, "confidence": confidence,
+        "main_set": main_key, "steps": cfg.steps, "selected_step": best["step"],
+        "selected_is_start": unchanged, "keep": keep, "teacher_input": teacher_input,
+        "seconds": time.time() - t_start, "resolution": _resolution(evals, cfg),
+        "selection": ("student checkpoint with the lowest label-free score (photometric error of the "
+                      "right view warped by the prediction + left-right consistency, "
+                      f"{cfg.select_images} unlabelled images, every {cfg.check_every} steps, step 0 "
+                      "included); no ground truth used to train or to choose"),
         "config": to_dict(cfg), "checkpoint": cfg.checkpoint,
     }
-    from cststereo.commands._common import write_json
-
-    write_json(str(out / "metrics.json"), result)
+    write_json(out / "metrics.json", result)
     from cststereo.engine.demo_report import build_demo_report
 
-    build_demo_report(out, result, real_eval, model, first_pred["before"], first_pred["after"],
-                      conf_curves, filt, real_key)
+    build_demo_report(out, result, evals[main_key], model, first_pred["before"], first_pred["after"],
+                      conf_curves, filt, main_key)
     result["seconds"] = time.time() - t_start
-    write_json(str(out / "metrics.json"), result)
+    write_json(out / "metrics.json", result)
     return result
 
 
-def _resolution(ds, cfg: DemoConfig, key: str) -> str:
-    h, w = ds[0].size
-    return (f"{key} evaluated at {h}x{w} (scale {cfg.real_scale} of the files; disparities in pixels of "
-            f"that size); synthetic target at {cfg.target_size[0]}x{cfg.target_size[1]}")
+def _resolution(evals: dict, cfg: DemoConfig) -> str:
+    parts = []
+    for key, ds in evals.items():
+        sizes = {ds[i].size for i in range(len(ds))}
+        hs, ws = [s[0] for s in sizes], [s[1] for s in sizes]
+        size = f"{hs[0]}x{ws[0]}" if len(sizes) == 1 else f"{min(hs)}-{max(hs)}x{min(ws)}-{max(ws)}"
+        scale = ("half of the stored Middlebury size" if key == "real_test"
+                 else f"scale {cfg.real_scale} of the files")
+        parts.append(f"{key}: {len(ds)} pair(s) at {size} (HxW, {scale})")
+    return "; ".join(parts) + "; disparities in pixels of the evaluated size"
