@@ -12,7 +12,7 @@ most confident pixels, per image then averaged. Writes confidence.json and a plo
 
 Examples:
   cststereo confidence -c raft_stereo_tiny-synth --dataset motorcycle --data scale=0.5
-  cststereo confidence -c ckpt.safetensors --dataset synthetic --data preset=target_weak --metric bad --threshold 2
+  cststereo confidence -c runs/tiny/last.safetensors --dataset synthetic --data preset=target_weak --metric bad --threshold 2
 """
 
 

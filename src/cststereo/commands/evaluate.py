@@ -13,7 +13,7 @@ Examples:
   cststereo evaluate -c raft_stereo_tiny-synth --dataset motorcycle --data scale=0.5
   cststereo evaluate -c raftstereo-middlebury.pth --model raft_stereo --dataset middlebury2014 \\
       --root MiddEval3 --data resolution=H --benchmark middlebury-script
-  cststereo evaluate -c run/last.safetensors --dataset folder --root my_pairs --out eval_out
+  cststereo evaluate -c runs/cst/best_student.safetensors --dataset folder --root my_pairs --out eval_out --scale 0.5
 """
 
 

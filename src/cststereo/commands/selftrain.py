@@ -24,7 +24,9 @@ Examples:
       --out runs/cst --set steps=500 --threads 2
   cststereo selftrain --preset tiny-target --out runs/cst_synth --set filters.mode=hard
   cststereo selftrain --init raftstereo-sceneflow.pth --set model=raft_stereo \\
-      --unlabelled holopix50k --root Holopix50k --set crop=[320,720] --device cuda --out runs/holo
+      --unlabelled holopix50k --root Holopix50k --set crop=[320,720] --out runs/holo
+(the last with the authors' RAFT-Stereo weights; on a GPU add --device cuda). The first writes
+runs/cst/best_student.safetensors, the checkpoint to use next (the run's last line says why).
 """
 
 

@@ -1,0 +1,174 @@
+"""Every example in a subcommand's ``--help`` runs as written (issue 14 item 8).
+
+The examples are read from each command's DESCRIPTION ("Examples:" block) and executed through
+the CLI in a scratch folder that holds the files they name (a pair im0.png/im1.png, folders of
+pairs, stand-ins for the authors' RAFT-Stereo weights and for downloaded benchmarks). To keep
+them quick, EXTRA appends tiny settings (few steps, small crops, few iterations) after the
+example's own arguments; the example text itself is what is run, and a command that fails is
+reported with the example. The order follows the help's story: train and selftrain write the
+checkpoints the later examples use.
+"""
+import shlex
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from cststereo import io
+from cststereo.cli import COMMANDS, main
+
+# command -> (prefix of an example's arguments -> extra arguments appended to make it quick; a
+# later option wins in argparse, so e.g. --threads 1 overrides an example's --threads 2 on a busy box)
+_TRAIN = ["--set", "steps=2", "--set", "batch_size=1", "--set", "val_every=0", "--set", "train_iters=2",
+          "--set", "augment.crop=[32,64]", "--set", "save_every=1", "--set", "num_workers=0", "--no-progress", "--threads", "1"]
+_SELF = ["--set", "steps=1", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=2",
+         "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=1", "--set", "select_images=1",
+         "--set", "val_every=0", "--set", "cache=false", "--no-progress", "--threads", "1"]
+EXTRA = {
+    "train": [("--preset tiny-synth --out runs/tiny ", _TRAIN), ("--preset tiny-synth --out runs/tiny500", _TRAIN),
+              ("--out runs/tiny --resume --set", ["--set", "steps=3", "--no-progress"]),
+              ("--out runs/tiny --resume", [])],
+    "selftrain": [("--preset", _SELF + ["--set", "select=last"]), ("", _SELF)],
+    "evaluate": [("", ["--iters", "2", "--no-progress"])],
+    "predict": [("", ["--iters", "2", "--no-progress"])],
+    "confidence": [("", ["--iters", "2", "--limit", "1", "--no-progress"])],
+    # the first demo example runs end to end with these; the other two up to the engine (same result)
+    "demo": [("", ["--quick", "--steps", "1", "--set", "select_images=1", "--set", "sgbm=false", "--no-progress"])],
+}
+# each command's examples, in this order (dependencies first)
+ORDER = ("synth", "train", "selftrain", "evaluate", "predict", "confidence", "metrics", "demo")
+
+
+def help_examples(command: str) -> list[str]:
+    """The example command lines of ``cststereo COMMAND --help`` (continuation lines joined)."""
+    import importlib
+
+    text = importlib.import_module(f"cststereo.commands.{command}").DESCRIPTION
+    if "Examples:" not in text:
+        return []
+    lines, out, cur = text.split("Examples:", 1)[1].splitlines(), [], None
+    for line in lines:
+        s = line.strip()
+        if cur is not None:
+            cur += " " + s.rstrip("\\").strip()
+            if not s.endswith("\\"):
+                out.append(cur)
+                cur = None
+        elif s.startswith("cststereo "):
+            if s.endswith("\\"):
+                cur = s.rstrip("\\").strip()
+            else:
+                out.append(s)
+    assert cur is None, f"{command}: an example ends with a continuation"
+    return out
+
+
+def _extra(command: str, args: str) -> list[str]:
+    for prefix, extra in EXTRA.get(command, []):
+        if args.startswith(prefix):
+            return extra
+    return []
+
+
+def _write_pairs(root, n=2, size=(64, 96), seed=0):
+    from cststereo.data.synthetic import write_dataset
+
+    write_dataset(root, "source", n=n, size=size, seed=seed, progress=False)
+
+
+@pytest.fixture()
+def scratch(tmp_path, monkeypatch):
+    """A folder holding every file the examples name."""
+    monkeypatch.chdir(tmp_path)
+    _write_pairs(tmp_path / "my_pairs", size=(96, 128))  # left/ right/ disp/
+    _write_pairs(tmp_path / "data", seed=1)
+    _write_pairs(tmp_path / "my", seed=2)
+    for side, name in (("left", "im0.png"), ("right", "im1.png")):
+        (tmp_path / name).write_bytes((tmp_path / "data" / side / "000000.png").read_bytes())
+    # stand-ins for the authors' RAFT-Stereo weights (plain state dicts as torch.save writes them)
+    from cststereo.models import create_model
+
+    torch.manual_seed(0)
+    sd = {"module." + k: v for k, v in create_model("raft_stereo").state_dict().items()}
+    torch.save(sd, tmp_path / "raftstereo-middlebury.pth")
+    torch.save(sd, tmp_path / "raftstereo-sceneflow.pth")
+    # a MiddEval3 training scene at resolution H and a Holopix50k train split
+    scene = tmp_path / "MiddEval3" / "trainingH" / "Toy"
+    scene.mkdir(parents=True)
+    for src, dst in (("left/000000.png", "im0.png"), ("right/000000.png", "im1.png")):
+        (scene / dst).write_bytes((tmp_path / "my_pairs" / src).read_bytes())
+    disp = io.read_pfm(tmp_path / "my_pairs" / "disp" / "000000.pfm")
+    io.write_pfm(scene / "disp0GT.pfm", disp)
+    io.write_image(scene / "mask0nocc.png", np.full(disp.shape, 255, np.uint8))
+    for side in ("left", "right"):
+        d = tmp_path / "Holopix50k" / "train" / side
+        d.mkdir(parents=True)
+        img = io.read_image(tmp_path / "my" / side / "000000.png")
+        io.write_image(d / f"000001_{side}.jpg", img)
+    return tmp_path
+
+
+def test_every_command_has_examples_and_the_parser_finds_them():
+    found = {c: help_examples(c) for c in COMMANDS}
+    assert set(ORDER) == set(COMMANDS)
+    for c in ("train", "selftrain", "evaluate", "predict", "confidence", "demo"):
+        assert found[c], f"{c} --help has no examples"
+    joined = help_examples("selftrain")[0]
+    assert "--root my_pairs --out runs/cst" in joined  # continuation lines are joined
+
+
+@pytest.fixture()
+def keep_threads():
+    n = torch.get_num_threads()  # the examples' --threads would outlive the test
+    yield
+    torch.set_num_threads(n)
+
+
+def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_threads):
+    import cststereo.engine.demo as demo_engine
+
+    real_run_demo = demo_engine.run_demo
+    demo_calls, demo_result = [], {}
+
+    def quick_demo(cfg, out_dir, progress=True):
+        demo_calls.append(cfg)
+        demo_result.update(real_run_demo(cfg, out_dir, progress=progress))
+        return demo_result
+
+    monkeypatch.setattr(demo_engine, "run_demo", quick_demo)
+    ran, times = [], {}
+    for command in ORDER:
+        for example in help_examples(command):
+            words = shlex.split(example)
+            assert words[:2] == ["cststereo", command], example
+            args = example.split(command, 1)[1].strip()
+            argv = words[1:] + _extra(command, args)
+            if command == "demo" and demo_calls:
+                # one demo run end to end (about 30 s); the others are checked up to the engine
+                monkeypatch.setattr(demo_engine, "run_demo", _config_only(demo_calls, demo_result))
+            t0 = time.perf_counter()
+            rc = main(argv + (["--threads", "1"] if "--threads" not in argv else []))
+            captured = capsys.readouterr()
+            times[example] = time.perf_counter() - t0
+            assert rc == 0, f"example failed: {example}\n{captured.err[-2000:]}"
+            ran.append(example)
+    assert (scratch / "runs" / "cst" / "best_student.safetensors").is_file()
+    assert (scratch / "pred_half" / "000000.png").is_file() and (scratch / "eval_out" / "metrics.json").is_file()
+    assert len(demo_calls) == len(help_examples("demo"))
+    user = [c for c in demo_calls if c.left]
+    assert user and user[0].real_scale == 0.5  # --scale 0.5 of the own-pairs example
+    assert len(ran) == sum(len(help_examples(c)) for c in ORDER)
+    print("\n".join(f"{t:6.1f} s  {e}" for e, t in times.items()))
+
+
+def _config_only(calls, result):
+    def run(cfg, out_dir, progress=True):
+        from pathlib import Path
+
+        calls.append(cfg)
+        for p in (*cfg.left, *cfg.right):
+            assert Path(p).is_file(), p
+        return result  # what the one full run returned
+
+    return run
