@@ -16,7 +16,7 @@ def _fake_output(sigma, delta):
 
 
 def test_ranking_scores_order_like_the_weights_without_saturation_ties():
-    cfg = FilterConfig()
+    cfg = FilterConfig(norm="px")
     g = torch.Generator().manual_seed(0)
     sigma = torch.rand(1, 1, 20, 30, generator=g) * 6
     delta = torch.rand(1, 1, 20, 30, generator=g) * 2

@@ -8,8 +8,8 @@ from cststereo.config import from_dict
 from cststereo.errors import ConfigError, InputError
 from cststereo.losses import selftrain_loss
 from cststereo.selftrain.filters import dde_from_features, soft_weight
-from cststereo.selftrain.teacher import (FilterConfig, dde_from_output, multiscale_predict, predict_right,
-                                         teacher_pass)
+from cststereo.selftrain.teacher import (FilterConfig, dde_from_output, multiscale_predict, normalised_stats,
+                                         predict_right, teacher_pass)
 from cststereo.types import StereoOutput
 
 H, W = 16, 24  # W * 1.5 and W * 0.75 are whole
@@ -86,7 +86,7 @@ def test_back_scaling_divides_by_s():
     bias, c = 1.2, 7.0
     model = FakeStereo(bias=bias)
     left, right = make_pair(c)
-    out = teacher_pass(model, left, right, FilterConfig())
+    out = teacher_pass(model, left, right, FilterConfig(norm="px"))
     for s, p in out.preds_by_scale.items():
         torch.testing.assert_close(p, torch.full_like(p, c + bias / s))
     vals = np.array([c + bias / s for s in (1.5, 1.0, 0.75)])
@@ -98,7 +98,7 @@ def test_teacher_pass_iterations_weights_and_modes():
     model = FakeStereo(osc=0.4)
     green = torch.linspace(0, 255, W).expand(H, W)
     left, right = make_pair(5.0, green, batch=2)
-    out = teacher_pass(model, left, right, FilterConfig())
+    out = teacher_pass(model, left, right, FilterConfig(norm="px"))
     amp = 0.4 * green / 255.0
     assert len(out.iters) == model.eval_iters and all(c["iters"] == 6 for c in model.calls)
     torch.testing.assert_close(out.disp, out.iters[-1])
@@ -107,8 +107,31 @@ def test_teacher_pass_iterations_weights_and_modes():
     torch.testing.assert_close(out.w_soft, out.w_rc * out.w_ic)
     torch.testing.assert_close(out.weight, out.w_soft)
     assert out.stats()["mean_w_soft"] == pytest.approx(float(out.w_soft.mean()))
-    hard = teacher_pass(model, left, right, FilterConfig(mode="hard"))
+    hard = teacher_pass(model, left, right, FilterConfig(mode="hard", norm="px"))
     assert torch.equal(hard.weight, (out.w_soft > 0.5).float())
+
+
+def test_disparity_normalised_weights_by_hand_and_scale_free():
+    """norm=disparity: the paper's eps/tau apply at ref_disp px and scale with d (delta) and d^2 (sigma)."""
+    model = FakeStereo(osc=0.4, bias=0.8)
+    green = torch.linspace(0, 255, W).expand(H, W)
+    left, right = make_pair(25.0, green)
+    cfg = FilterConfig(norm="disparity", ref_disp=40.0)
+    out = teacher_pass(model, left, right, cfg)
+    k = 40.0 / out.disp.clamp_min(2.0)
+    torch.testing.assert_close(out.w_ic, soft_weight(out.delta * k, 10.0, 0.5))
+    torch.testing.assert_close(out.w_rc, soft_weight(out.sigma * k * k, 5.0, 2.0))
+    torch.testing.assert_close(out.w_soft, out.w_rc * out.w_ic)
+    px = teacher_pass(model, left, right, FilterConfig(norm="px"))
+    torch.testing.assert_close(px.delta, out.delta)  # the raw statistics do not change
+    assert not torch.allclose(px.w_soft, out.w_soft)
+    # a resize by s scales d, delta by s and sigma by s^2: the weights stay the same
+    sig, dlt, d = out.sigma, out.delta, out.disp
+    for s in (0.5, 2.0):
+        a = normalised_stats(sig * s * s, dlt * s, d * s, cfg)
+        b = normalised_stats(sig, dlt, d, cfg)
+        torch.testing.assert_close(a[0], b[0])
+        torch.testing.assert_close(a[1], b[1])
 
 
 def test_single_pass_when_mrpcf_not_needed():

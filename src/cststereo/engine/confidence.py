@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from cststereo import metrics as M
 from cststereo.errors import InputError
-from cststereo.selftrain.teacher import FilterConfig, teacher_pass
+from cststereo.selftrain.teacher import FilterConfig, normalised_stats, teacher_pass
 
 FILTER_NAMES = ("w_rc", "w_ic", "w_soft", "lrc", "dde")
 
@@ -27,10 +27,11 @@ FILTER_NAMES = ("w_rc", "w_ic", "w_soft", "lrc", "dde")
 def confidence_maps(t, cfg: FilterConfig) -> dict[str, torch.Tensor]:
     """Ranking scores (higher = more trusted) for each filter of a TeacherOutput ``t``."""
     out: dict[str, torch.Tensor] = {}
-    log_ic = -F.softplus(cfg.eps_ic * (t.delta - cfg.tau_ic))
+    sigma, delta = normalised_stats(t.sigma, t.delta, t.disp, cfg)
+    log_ic = -F.softplus(cfg.eps_ic * (delta - cfg.tau_ic))
     out["w_ic"] = log_ic
-    if t.sigma is not None:
-        log_rc = -F.softplus(cfg.eps_rc * (t.sigma - cfg.tau_rc))
+    if sigma is not None:
+        log_rc = -F.softplus(cfg.eps_rc * (sigma - cfg.tau_rc))
         out["w_rc"] = log_rc
         out["w_soft"] = log_rc + log_ic
     if "lrc_diff" in t.extras:

@@ -33,6 +33,11 @@ class FilterConfig:
         ``dde_percentile`` % most confident pixels of each image, in both modes).
     dde_interp / dde_upsample: see :func:`cststereo.selftrain.filters.dde_from_features`.
     compute_all: also compute the maps the chosen filter does not need (for diagnostics).
+    norm: ``px`` compares sigma (px^2) and delta (px) with tau_rc / tau_ic as they are (the paper);
+        ``disparity`` makes both scale-aware: sigma * (ref_disp / d)^2 and delta * ref_disp / d with
+        d = max(P^O, min_disp), i.e. eps/tau are the paper's values at a disparity of ``ref_disp`` px
+        and the thresholds grow with the disparity (tau_ic = 1.25 % of d, sqrt(tau_rc) = 3.5 % of d
+        at the defaults), so a resize of the images by s leaves the weights unchanged.
     """
 
     scales: tuple[float, ...] = (1.5, 1.0, 0.75)
@@ -50,8 +55,15 @@ class FilterConfig:
     dde_interp: Literal["round", "linear"] = "round"
     dde_upsample: Literal["nearest", "bilinear"] = "nearest"
     compute_all: bool = False
+    norm: Literal["px", "disparity"] = "disparity"
+    ref_disp: float = 40.0
+    min_disp: float = 2.0
 
     def __post_init__(self) -> None:
+        if self.norm not in ("px", "disparity"):
+            raise ConfigError(f"norm must be 'px' or 'disparity', got {self.norm!r}")
+        if self.ref_disp <= 0 or self.min_disp <= 0:
+            raise ConfigError("ref_disp and min_disp must be > 0")
         if 1.0 not in self.scales:
             raise ConfigError(f"scales must contain 1.0 (the pass giving P^O), got {self.scales}")
         if any(s <= 0 for s in self.scales) or len(set(self.scales)) != len(self.scales):
@@ -119,6 +131,15 @@ def teacher_mode(model: nn.Module, device_type: str = "cpu") -> Iterator[None]:
     finally:
         for m, was_training in modes:
             m.training = was_training
+
+
+def normalised_stats(sigma: torch.Tensor | None, delta: torch.Tensor, disp: torch.Tensor,
+                     cfg: FilterConfig) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """sigma and delta in the units that ``cfg.eps_*``/``cfg.tau_*`` are given in (see ``norm``)."""
+    if cfg.norm == "px":
+        return sigma, delta
+    k = cfg.ref_disp / disp.abs().clamp_min(cfg.min_disp)
+    return (None if sigma is None else sigma * k * k), delta * k
 
 
 def _check_pair(left: torch.Tensor, right: torch.Tensor) -> None:
@@ -254,6 +275,12 @@ def teacher_pass(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
     w_rc = sigma = w_soft = None
     if cfg.needs("rc"):
         w_rc, sigma = filters.mrpcf(list(preds.values()), eps=cfg.eps_rc, tau=cfg.tau_rc)
+    if cfg.norm != "px":
+        x_rc, x_ic = normalised_stats(sigma, delta, disp, cfg)
+        w_ic = filters.soft_weight(x_ic, cfg.eps_ic, cfg.tau_ic)
+        if x_rc is not None:
+            w_rc = filters.soft_weight(x_rc, cfg.eps_rc, cfg.tau_rc)
+    if w_rc is not None:
         w_soft = w_rc * w_ic
     if "disp_right" in extras:
         extras["w_lrc"], extras["lrc_diff"] = filters.lrc(
