@@ -43,6 +43,8 @@ def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     # the second predict takes the scale the checkpoint was self-trained at, and says so
     assert "0.5" in out and "scale" in out
+    # the evaluation states its units, averaging and scale
+    assert "units: EPE and RMSE in px" in out and "averaging: per image" in out and "--scale 0.5" in out
     for d in ("before", "after"):
         pfm = sorted((tmp_path / d).glob("*.pfm"))
         assert pfm, d

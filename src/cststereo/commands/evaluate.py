@@ -82,6 +82,12 @@ def run(args) -> int:
         msg = beyond_range_warning(b["pixels"], b["of"], rng, scale, "evaluate")
         if msg:
             print(msg, file=sys.stderr)
+    averaging = result["aggregate"].get("averaging", "per_image")
+    units = ("EPE and RMSE in px of the input images (after --scale the disparities are returned at "
+             "the input size); D1 and bad-x in % of the valid GT pixels")
+    result.update(checkpoint=str(args.checkpoint), dataset={"name": args.dataset, **{k: str(v) for k, v in kwargs.items()}},
+                  units=units, averaging=averaging)
+    result.setdefault("scale", scale)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -99,4 +105,6 @@ def run(args) -> int:
         print(f"{args.dataset}: {len(result['per_image'])} images, metric definition: {result['benchmark']}, "
               f"--scale {scale:g}, {result['seconds_per_image']:.2f} s/image")
         print(format_table(result["tables"]))
+        print(f"units: {units}; averaging: {averaging.replace('_', ' ')} (mean of per-image values for "
+              "'per image', all pixels pooled for 'pooled')")
     return 0
