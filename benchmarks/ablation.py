@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import torch
+
+from _common import git_commit
 
 ROWS = [
     # name, table, overrides of SelfTrainConfig (None = no self-training)
@@ -40,14 +41,6 @@ ROWS = [
     ("K = never", "3", {"ema_every": "never"}),
 ]
 DEFAULT_K = 10  # the CST row's K (Table 3 lists it as K = 10)
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except Exception:
-        return "unknown"
 
 
 def _score(model, datasets) -> dict:
@@ -124,7 +117,7 @@ def main() -> None:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).with_suffix(".json").write_text(json.dumps({"results": results, "not_run": not_run,
                                                                "args": vars(args)}, indent=2))
-    Path(args.out).write_text(render(results, not_run, args, elapsed, _git_commit()))
+    Path(args.out).write_text(render(results, not_run, args, elapsed, git_commit()))
     print(f"wrote {args.out} ({elapsed / 60:.1f} min)")
 
 

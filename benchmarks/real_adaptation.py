@@ -30,7 +30,6 @@ import argparse
 import json
 import math
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,17 +37,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from _common import git_commit
+
 SIZES = (("stored", 1.0), ("half", 0.5))
 MODES = (("ST, no filter", {"filters.mode": "none"}), ("ST, hard filter", {"filters.mode": "hard"}),
          ("CST (soft)", {}))
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except Exception:
-        return "unknown"
 
 
 # ------------------------------------------------------------------------------------- SGBM
@@ -263,7 +256,7 @@ def main() -> None:
                   "rho", round(res["rho"], 2), f"{res['seconds']:.0f}s", flush=True)
         rows += [row, last_row]
     result = {
-        "rows": rows, "commit": _git_commit(), "date": time.strftime("%Y-%m-%d"),
+        "rows": rows, "commit": git_commit(), "date": time.strftime("%Y-%m-%d"),
         "minutes": (time.time() - t0) / 60, "threads": args.threads, "init": args.init,
         "command": "python " + " ".join(sys.argv), "steps": args.steps, "batch_size": args.batch_size,
         "crop": list(args.crop), "train_scale": args.train_scale, "ema_every": args.ema_every,

@@ -13,15 +13,7 @@ from cststereo.engine.batches import DatasetSpec
 from cststereo.engine.hooks import ProgressBar
 from cststereo.engine.supervised import AugmentConfig, TrainConfig
 from cststereo.engine.trainer import Trainer, make_optimizer
-from cststereo.models import create_model, read_checkpoint_metadata, save_checkpoint
-
-
-@pytest.fixture(scope="module")
-def init_ckpt(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ckpt") / "init.safetensors"
-    save_checkpoint(path, create_model("raft_stereo_tiny"), step=0)
-    return str(path)
+from cststereo.models import read_checkpoint_metadata
 
 
 def _selftrain(init, out, *extra):

@@ -12,21 +12,13 @@ from cststereo.data.registry import build_dataset
 from cststereo.engine.batches import DatasetSpec
 from cststereo.engine.selftrain import SelfTrainConfig, selftrain
 from cststereo.errors import ConfigError, FileFormatError
-from cststereo.models import create_model, load_checkpoint, save_checkpoint
+from cststereo.models import load_checkpoint
 from cststereo.selftrain import selection
 from cststereo.selftrain.teacher import FilterConfig
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 needs_real = pytest.mark.skipif(not (REAL / "splits.json").exists(),
                                 reason="../shared/data/real is not beside the checkout")
-
-
-@pytest.fixture(scope="module")
-def init_ckpt(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ckpt") / "init.safetensors"
-    save_checkpoint(path, create_model("raft_stereo_tiny"), step=0)
-    return str(path)
 
 
 # ------------------------------------------------------------------------------ the real folder

@@ -8,19 +8,11 @@ import torch
 from cststereo.config import replace
 from cststereo.engine.batches import DatasetSpec, StepBatches
 from cststereo.engine.selftrain import SelfTrainConfig, SelfTrainStep, selftrain
-from cststereo.models import create_model, load_checkpoint, save_checkpoint
+from cststereo.models import load_checkpoint
 from cststereo.selftrain.ema import EMATeacher
 from cststereo.selftrain.teacher import FilterConfig
 
 SYN = DatasetSpec("synthetic", {"preset": "target_weak", "n": 3, "size": [48, 80], "seed": 5})
-
-
-@pytest.fixture(scope="module")
-def init_ckpt(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ckpt") / "init.safetensors"
-    save_checkpoint(path, create_model("raft_stereo_tiny"), step=0)
-    return str(path)
 
 
 def _cfg(init, **kw):

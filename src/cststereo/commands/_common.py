@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 from cststereo.errors import ConfigError
+from cststereo.io import write_json  # noqa: F401  (the commands import it from here)
 
 
 def add_runtime_args(p: argparse.ArgumentParser) -> None:
@@ -70,23 +70,6 @@ def load_model(args):
     from cststereo.models import load_checkpoint
 
     return load_checkpoint(args.checkpoint, model=args.model, device=args.device)
-
-
-def write_json(path: str, obj) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=2, default=_json_default)
-    os.replace(tmp, path)
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def list_files(spec: str, suffixes: tuple[str, ...]) -> list:

@@ -58,25 +58,8 @@ def per_scene_figure(per_scene: dict[str, dict[str, float]], path: Path, title: 
     return FIG._finish(fig, path)
 
 
-def selection_figure(rows: list[dict], path: Path) -> Path:
-    """Training loss and the label-free selection score against the step."""
-    fig = FIG._new_figure((960, 320))
-    for i, (ylabel, keys) in enumerate((("loss", ("loss",)),
-                                        ("mean weight", ("mean_w_soft", "frac_w_soft_gt_0.5")),
-                                        ("label-free score (lower is better)", ("select_score",)))):
-        ax = fig.add_subplot(1, 3, i + 1)
-        for k in keys:
-            pts = [(r["step"], r[k]) for r in rows if isinstance(r.get(k), (int, float))]
-            if pts:
-                xs, ys = zip(*pts)
-                ax.plot(xs, ys, marker="o" if len(pts) < 30 else None, markersize=3, label=k)
-        ax.set_xlabel("step")
-        ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-    fig.tight_layout()
-    return FIG._finish(fig, path)
+SELECTION_PANELS = (("loss", ("loss",)), ("mean weight", ("mean_w_soft", "frac_w_soft_gt_0.5")),
+                    ("label-free score (lower is better)", ("select_score",)))
 
 
 def build_demo_report(out: Path, result: dict, main_ds, before_model, before: np.ndarray, after: np.ndarray,
@@ -101,7 +84,7 @@ def build_demo_report(out: Path, result: dict, main_ds, before_model, before: np
                       ("w_soft = w_rc * w_ic", t.w_soft[0, 0].numpy(), "confidence"),
                       ("|error| of the teacher", err_t, "error")], figdir / "weights.png", ncols=2)
     rows = [json.loads(x) for x in open(out / "selftrain" / "log.jsonl")]
-    selection_figure(rows, figdir / "training.png")
+    FIG.training_curves(rows, figdir / "training.png", panels=SELECTION_PANELS)
     sections = []
     intro = (f"{result['checkpoint']} self-trained with consistency-aware pseudo-labels for {result['steps']} "
              f"steps in {result['seconds']:.0f} s on unlabelled real images (their labels are never read). "

@@ -239,16 +239,20 @@ def fig_to_base64_png(fig) -> str:
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def training_curves(rows: Sequence[dict], path=None, *, size_px: tuple[int, int] = (960, 320)):
-    """Loss, mean pseudo-label weights and validation EPE against step, from log.jsonl rows."""
+TRAINING_PANELS = (
+    ("loss", ("loss",)),
+    ("mean weight", ("mean_w_rc", "mean_w_ic", "mean_w_soft", "frac_w_soft_gt_0.5")),
+    ("validation EPE (px)", ("val_student_epe", "val_teacher_epe", "val_epe", "val_ema_epe")),
+)
+
+
+def training_curves(rows: Sequence[dict], path=None, *, size_px: tuple[int, int] = (960, 320),
+                    panels: Sequence[tuple[str, Sequence[str]]] = TRAINING_PANELS):
+    """One panel per ``(ylabel, log keys)`` of ``panels`` against step, from log.jsonl rows
+    (default: loss, mean pseudo-label weights and validation EPE)."""
     if not rows:
         raise InputError("training_curves: no log rows")
     fig = _new_figure(size_px)
-    panels = (
-        ("loss", ("loss",)),
-        ("mean weight", ("mean_w_rc", "mean_w_ic", "mean_w_soft", "frac_w_soft_gt_0.5")),
-        ("validation EPE (px)", ("val_student_epe", "val_teacher_epe", "val_epe", "val_ema_epe")),
-    )
     for i, (ylabel, keys) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), i + 1)
         for k in keys:
