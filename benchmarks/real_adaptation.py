@@ -75,6 +75,32 @@ def evaluate_model(model, root: str, split: str, scale: float) -> dict:
                           for row in r["per_image"]}}
 
 
+def confidence_per_scene(model, root: str, scale: float) -> dict:
+    """AUSE and EPE of the 50 % most confident pixels of every weight map, per scene (all 27)."""
+    from cststereo import metrics as M
+    from cststereo.data.registry import build_dataset
+    from cststereo.engine.confidence import confidence_maps
+    from cststereo.selftrain.teacher import FilterConfig, teacher_pass
+
+    cfg = FilterConfig(compute_all=True)
+    ds = build_dataset("folder", root=root, scale=scale)
+    splits = json.loads((Path(root) / "splits.json").read_text())
+    out = {}
+    for i in range(len(ds)):
+        s = ds[i]
+        t = teacher_pass(model, s.left[None], s.right[None], cfg)
+        gt = s.disp[0].numpy()
+        mask = s.valid[0].numpy() & np.isfinite(gt)
+        err = M.abs_error(t.disp[0, 0].numpy(), np.where(mask, gt, 0.0))
+        maps = confidence_maps(t, cfg)
+        row = {"split": "test" if s.name in splits.get("test", []) else "train"}
+        for k in ("w_soft", "w_rc", "w_ic", "lrc", "dde"):
+            r = M.confidence_report(maps[k][0, 0].numpy(), err, mask, metric="epe")
+            row[k] = {"ause": r["ause"], "keep50_epe": r["keep50_epe"]}
+        out[s.name] = row
+    return out
+
+
 def spearman(a: list[float], b: list[float]) -> float:
     """Spearman's rank correlation (average ranks for ties)."""
     def ranks(v):
@@ -182,6 +208,28 @@ def write_report(path: Path, result: dict) -> None:
         if row.get("rho"):
             lines.append(f"- {row['name']}: " + ", ".join(f"{r:.2f}" for r in row["rho"]) +
                          f" (selected steps: {', '.join(str(s) for s in row['selected_steps'])})")
+    conf = result.get("confidence")
+    if conf:
+        maps = ("w_soft", "w_rc", "w_ic", "lrc", "dde")
+        lines += ["", "## Do the weights rank the start model's errors?", "",
+                  "AUSE (area between the sparsification curve of the map and the oracle's; lower is "
+                  "better) and, in brackets, the EPE (px) of the 50 % most confident pixels, for the "
+                  "start checkpoint as teacher (default filter settings: scales 1.5/1/0.75, "
+                  "norm=disparity). Means over the scenes of each split, then every `test` scene.", ""]
+        for tag in conf:
+            lines += [f"### {tag} size", "", "| scenes | " + " | ".join(maps) + " |", "|---|" + "---|" * len(maps)]
+            for split in ("train", "test", "all"):
+                rows = [r for r in conf[tag].values() if split == "all" or r["split"] == split]
+                cells = [f"{np.mean([r[k]['ause'] for r in rows]):.3f} ({np.mean([r[k]['keep50_epe'] for r in rows]):.2f})"
+                         for k in maps]
+                lines.append(f"| {split} ({len(rows)}) | " + " | ".join(cells) + " |")
+            for name, r in conf[tag].items():
+                if r["split"] == "test":
+                    best = min(maps[3:], key=lambda k: r[k]["ause"])
+                    mark = " (w_soft < LRC, DDE)" if r["w_soft"]["ause"] < r[best]["ause"] else ""
+                    lines.append(f"| {name}{mark} | " + " | ".join(
+                        f"{r[k]['ause']:.3f} ({r[k]['keep50_epe']:.2f})" for k in maps) + " |")
+            lines.append("")
     if result.get("notes"):
         lines += ["", "Notes:", ""] + [f"- {n}" for n in result["notes"]]
     path.write_text("\n".join(lines) + "\n")
@@ -207,6 +255,8 @@ def main() -> None:
     ap.add_argument("--source-preset", default="source_wide")
     ap.add_argument("--rows", default="none,hard,soft,transductive",
                     help="comma list of self-training rows to run: none, hard, soft, transductive")
+    ap.add_argument("--no-confidence", dest="confidence", action="store_false",
+                    help="skip the per-scene ranking quality of the weight maps (all scenes, both sizes)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="runs/real_adaptation", help="directory for the runs")
     ap.add_argument("--out", default="docs/real_adaptation.md")
@@ -234,6 +284,11 @@ def main() -> None:
         print("sgbm", {s: (round(sg[s]["epe"], 3), round(sg[s]["bad2"], 4)) for s in sg}, flush=True)
     except ConfigError as exc:  # OpenCV missing
         notes.append(f"SGBM not run: {exc}")
+    confidence = {}
+    if args.confidence:
+        for name, sc in SIZES:
+            confidence[name] = confidence_per_scene(model, args.root, sc)
+            print("confidence", name, "done", flush=True)
     wanted = [r.strip() for r in args.rows.split(",") if r.strip()]
     plan = [(name, ov, "train") for (name, ov), key in zip(MODES, ("none", "hard", "soft")) if key in wanted]
     if "transductive" in wanted:
@@ -262,6 +317,7 @@ def main() -> None:
         "crop": list(args.crop), "train_scale": args.train_scale, "ema_every": args.ema_every,
         "ema_decay": args.ema_decay, "lr": args.lr, "check_every": args.check_every, "seeds": args.seeds,
         "source_per_batch": args.source_per_batch, "source_preset": args.source_preset, "notes": notes,
+        "confidence": confidence,
     }
     Path(args.json).write_text(json.dumps(result, indent=1, default=float))
     write_report(Path(args.out), result)

@@ -25,6 +25,11 @@ def main() -> None:
     ap.add_argument("run", help="training run directory (with last.safetensors, ema.safetensors, log.jsonl)")
     ap.add_argument("--name", default="raft_stereo_tiny-synth")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default=None, help="write here instead of into the package's assets")
+    ap.add_argument("--real", default=None,
+                    help="folder with splits.json (e.g. ../shared/data/real): also record the metrics on its "
+                         "train and test splits at half and stored size (reference only)")
+    ap.add_argument("--reproduce", default=None, help="the commands that reproduce the run (stored in the metadata)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -43,6 +48,10 @@ def main() -> None:
         "synthetic_target_real_test": build_dataset("synthetic", preset="target_real", n=16, size=(160, 320), seed=5000),
         "motorcycle_half": build_dataset("motorcycle", scale=0.5),
     }
+    if args.real:
+        for split in ("train", "test"):
+            for tag, scale in (("half", 0.5), ("stored", 1.0)):
+                sets[f"real_{split}_{tag}"] = build_dataset("folder", root=args.real, split=split, scale=scale)
     metrics = {}
     for key, ds in sets.items():
         t = evaluate(model, ds, benchmark=None, progress=False)["tables"]["all"]
@@ -58,10 +67,12 @@ def main() -> None:
         "train_config": meta["extra"].get("train_config"),
         "selected": best.name, "validation_epe": val, "stored_dtype": "float16",
         "commit": commit, "seed": meta["extra"].get("train_config", {}).get("seed"),
-        "reproduce": f"cststereo train --preset tiny-synth --out {run} --threads 2 && python tools/ship_model.py {run}",
+        "reproduce": args.reproduce or (f"cststereo train --preset tiny-synth --out {run} --threads 2 && "
+                                        f"python tools/ship_model.py {run}"),
         "metrics_note": "reference only: synthetic source val chose the weights; target/Motorcycle GT never used",
     }
-    out = Path(__file__).resolve().parents[1] / "src" / "cststereo" / "assets" / f"{args.name}.safetensors"
+    out = (Path(args.out) if args.out else
+           Path(__file__).resolve().parents[1] / "src" / "cststereo" / "assets" / f"{args.name}.safetensors")
     save_checkpoint(out, half, step=meta["step"], metrics=metrics, extra=extra)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) from {best.name} at step {meta['step']}")
     print(json.dumps(val))
