@@ -90,8 +90,10 @@ def test_train_scale_and_range_from_metadata(tmp_path):
     shipped = read_checkpoint_metadata("raft_stereo_tiny-synth")
     assert train_scale(shipped) is None  # supervised on synthetic data: no image scale
     lo, hi, what = trained_disp_range(shipped)
-    # synthetic 'source' at 256 px wide: 1..40 px, widened by the +-0.2 log2 rescaling of the augmentation
-    assert lo == pytest.approx(2 ** -0.2) and hi == pytest.approx(40 * 2 ** 0.2) and "source" in what
+    # synthetic 'source_wide' (1..85 px at 256 px wide) and 'source' (1..40 px), widened by the
+    # +-0.2 log2 rescaling of the augmentation
+    assert lo == pytest.approx(2 ** -0.2) and hi == pytest.approx(85 * 2 ** 0.2)
+    assert "source_wide" in what and "'source'" in what
     ck = _selftrained_checkpoint(tmp_path / "st.safetensors", scale=0.5)
     meta = read_checkpoint_metadata(ck)
     assert train_scale(meta) == 0.5
