@@ -46,20 +46,12 @@ MODES = (("ST, no filter", {"filters.mode": "none"}), ("ST, hard filter", {"filt
 
 # ------------------------------------------------------------------------------------- SGBM
 def evaluate_sgbm(root: str, split: str, scale: float) -> dict:
-    from cststereo import metrics as M
-    from cststereo.baselines import sgbm_sample
+    from cststereo import baselines
     from cststereo.data.registry import build_dataset
 
-    ds = build_dataset("folder", root=root, split=split, scale=scale)
-    rows = []
-    for i in range(len(ds)):
-        s = ds[i]
-        gt = s.disp[0].numpy()
-        valid = s.valid[0].numpy() & np.isfinite(gt)
-        pred = sgbm_sample(s)
-        rows.append({"name": s.name, **M.disparity_metrics(pred, gt, valid)})
-    agg = M.aggregate(rows, "per_image")
-    return {"epe": agg["epe"], "bad2": agg["bad2"], "per_scene": {r["name"]: r["epe"] for r in rows}}
+    r = baselines.evaluate_sgbm(build_dataset("folder", root=root, split=split, scale=scale))
+    return {"epe": r["aggregate"]["epe"], "bad2": r["aggregate"]["bad2"],
+            "per_scene": {row["name"]: row["epe"] for row in r["per_image"]}}
 
 
 # ------------------------------------------------------------------------------------ model
@@ -77,28 +69,15 @@ def evaluate_model(model, root: str, split: str, scale: float) -> dict:
 
 def confidence_per_scene(model, root: str, scale: float) -> dict:
     """AUSE and EPE of the 50 % most confident pixels of every weight map, per scene (all 27)."""
-    from cststereo import metrics as M
     from cststereo.data.registry import build_dataset
-    from cststereo.engine.confidence import confidence_maps
-    from cststereo.selftrain.teacher import FilterConfig, teacher_pass
+    from cststereo.engine.confidence import evaluate_confidence
 
-    cfg = FilterConfig(compute_all=True)
-    ds = build_dataset("folder", root=root, scale=scale)
     splits = json.loads((Path(root) / "splits.json").read_text())
-    out = {}
-    for i in range(len(ds)):
-        s = ds[i]
-        t = teacher_pass(model, s.left[None], s.right[None], cfg)
-        gt = s.disp[0].numpy()
-        mask = s.valid[0].numpy() & np.isfinite(gt)
-        err = M.abs_error(t.disp[0, 0].numpy(), np.where(mask, gt, 0.0))
-        maps = confidence_maps(t, cfg)
-        row = {"split": "test" if s.name in splits.get("test", []) else "train"}
-        for k in ("w_soft", "w_rc", "w_ic", "lrc", "dde"):
-            r = M.confidence_report(maps[k][0, 0].numpy(), err, mask, metric="epe")
-            row[k] = {"ause": r["ause"], "keep50_epe": r["keep50_epe"]}
-        out[s.name] = row
-    return out
+    res = evaluate_confidence(model, build_dataset("folder", root=root, scale=scale), progress=False)
+    return {row["name"]: {"split": "test" if row["name"] in splits.get("test", []) else "train",
+                          **{k: {"ause": row[k]["ause"], "keep50_epe": row[k]["keep50_epe"]}
+                             for k in ("w_soft", "w_rc", "w_ic", "lrc", "dde")}}
+            for row in res["per_image"]}
 
 
 def spearman(a: list[float], b: list[float]) -> float:

@@ -93,3 +93,20 @@ def sgbm_sample(sample, max_disp: float | None = None) -> np.ndarray:
         max_disp = float(gt[ok].max())
     to_u8 = lambda t: t.permute(1, 2, 0).numpy().round().clip(0, 255).astype(np.uint8)  # noqa: E731
     return sgbm_disparity(to_u8(sample.left), to_u8(sample.right), max_disp)
+
+
+def evaluate_sgbm(dataset) -> dict:
+    """SGBM on every labelled sample of ``dataset`` (each given its own GT range), scored like
+    ``cststereo evaluate --benchmark plain``: ``{"aggregate": mean over images of the per-image
+    metrics, "per_image": [{"name", "epe", ...}]}`` on the valid, finite GT pixels."""
+    from cststereo import metrics as M
+
+    rows = []
+    for i in range(len(dataset)):
+        s = dataset[i]
+        if s.disp is None:
+            raise InputError(f"SGBM evaluation: sample {s.name or i} has no ground truth")
+        gt = s.disp[0].numpy()
+        valid = (s.valid[0].numpy() if s.valid is not None else True) & np.isfinite(gt)
+        rows.append({"name": s.name or str(i), **M.disparity_metrics(sgbm_sample(s), gt, valid)})
+    return {"aggregate": M.aggregate(rows, "per_image"), "per_image": rows}

@@ -49,7 +49,8 @@ def evaluate_confidence(model, dataset: Iterable, *, cfg: FilterConfig | None = 
     """Sparsification analysis of every filter on a labelled dataset.
 
     Returns ``{"filters": {name: {"ause", "auc", "keep50_epe", ...}}, "curves": {name: (density,
-    value)}, "metric": ..., "n_images": N}`` with ``random`` and ``oracle`` rows included.
+    value)}, "per_image": [{"name", map name: its report}], "metric": ..., "n_images": N}`` with
+    ``random`` and ``oracle`` rows included (``per_image`` has no oracle row).
     """
     from tqdm.auto import tqdm
 
@@ -59,11 +60,13 @@ def evaluate_confidence(model, dataset: Iterable, *, cfg: FilterConfig | None = 
     n = len(dataset) if limit is None else min(limit, len(dataset))
     reports: dict[str, list[dict]] = {}
     curves: dict[str, list] = {}
+    names: list[str] = []
     rng = np.random.default_rng(seed)
     for i in tqdm(range(n), desc="confidence", disable=not progress, dynamic_ncols=True):
         s = dataset[i]
         if s.disp is None:
             raise InputError(f"sample {s.name or i} has no ground truth: confidence evaluation needs labels")
+        names.append(s.name or str(i))
         t = teacher_pass(model, s.left[None].to(device), s.right[None].to(device), cfg)
         gt = s.disp[0].numpy()
         mask = s.valid[0].numpy() & np.isfinite(gt)
@@ -85,7 +88,9 @@ def evaluate_confidence(model, dataset: Iterable, *, cfg: FilterConfig | None = 
     if metric == "epe":
         result["oracle"]["keep50_epe"] = result["oracle"]["keep50"]
     mean_curves = {k: M.mean_curve(v) for k, v in curves.items()}
+    per_image = [{"name": name, **{k: reports[k][j] for k in reports}} for j, name in enumerate(names)]
     return {"filters": result, "curves": {k: (c.density.tolist(), c.value.tolist()) for k, c in mean_curves.items()},
+            "per_image": per_image,
             "metric": metric, "threshold": threshold, "n_images": n,
             "ranking": "log-weights from sigma/delta (same order as w_rc, w_ic, w_soft)"}
 
