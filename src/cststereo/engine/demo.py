@@ -12,6 +12,7 @@ score (:mod:`cststereo.selftrain.selection`) on the unlabelled images themselves
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ import torch
 
 from cststereo.config import to_dict
 from cststereo.engine.batches import DatasetSpec
+from cststereo.errors import ConfigError
 from cststereo.io import write_json
 
 METRIC_KEYS = ("epe", "d1", "bad1", "bad2", "bad3", "bad4", "rmse", "n_pixels")
@@ -83,7 +85,7 @@ def _datasets(cfg: DemoConfig):
         evals["real_test"] = test
         return evals, unl, ("user_pairs" if cfg.gt else "real_test")
     if not 0 <= cfg.unlabelled <= 8:
-        raise ValueError(f"unlabelled must be in 0..8 (bundled scenes), got {cfg.unlabelled}")
+        raise ConfigError(f"unlabelled must be in 0..8 (bundled scenes), got {cfg.unlabelled}")
     unl = [DatasetSpec("motorcycle", {"scale": cfg.real_scale})]
     if cfg.unlabelled:
         unl.insert(0, DatasetSpec("folder", {"root": str(REAL_DEMO / "unlabelled"), "limit": cfg.unlabelled}))
@@ -93,8 +95,7 @@ def _datasets(cfg: DemoConfig):
 
 def _sgbm_scores(evals: dict, enabled: bool) -> tuple[dict, dict, str]:
     """SGBM metrics and per-scene EPE on every labelled evaluation set (or a note why not)."""
-    from cststereo import metrics as M
-    from cststereo.baselines import have_opencv, sgbm_sample
+    from cststereo.baselines import evaluate_sgbm, have_opencv
 
     if not enabled:
         return {}, {}, "SGBM comparison switched off (sgbm=false)"
@@ -102,13 +103,9 @@ def _sgbm_scores(evals: dict, enabled: bool) -> tuple[dict, dict, str]:
         return {}, {}, "SGBM not shown: pip install opencv-python-headless (make demo installs it)"
     scores, per_scene = {}, {}
     for key, ds in evals.items():
-        rows = []
-        for i in range(len(ds)):
-            s = ds[i]
-            gt = s.disp[0].numpy()
-            rows.append(M.disparity_metrics(sgbm_sample(s), gt, s.valid[0].numpy() & np.isfinite(gt)))
-            per_scene.setdefault(key, {})[s.name] = rows[-1]["epe"]
-        scores[key] = _metrics(M.aggregate(rows, "per_image"))
+        r = evaluate_sgbm(ds)
+        scores[key] = _metrics(r["aggregate"])
+        per_scene[key] = {row["name"]: row["epe"] for row in r["per_image"]}
     return scores, per_scene, ("OpenCV SGBM 3-way, block 5, numDisparities from each scene's GT range "
                                "(SGBM is given the range; the networks are not), holes filled from the "
                                "background side")
@@ -129,6 +126,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     evals, unl_specs, main_key = _datasets(cfg)
     model = load_checkpoint(cfg.checkpoint, device=cfg.device)
     say = (lambda s: print(s, flush=True)) if progress else (lambda s: None)
+    unlabelled_pairs = unl_specs[0].build(labels=False) if cfg.left and not cfg.gt else None
     first_pred: dict[str, np.ndarray] = {}  # tag -> prediction of the main set's first pair
     per_scene: dict[str, dict[str, dict[str, float]]] = {}  # set -> model -> scene -> EPE
 
@@ -142,11 +140,9 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
                 _save_pred(out / "predictions" / key / f"{name}_{tag}.pfm", pred)
             if key == main_key:
                 first_pred[tag] = next(iter(r["predictions"].values()))
-        if cfg.left and not cfg.gt:  # the user's pairs without GT: predictions only
-            ds = DatasetSpec("pairs", {"left": list(cfg.left), "right": list(cfg.right),
-                                       "scale": cfg.real_scale}).build()
-            for i in range(len(ds)):
-                s = ds[i]
+        if unlabelled_pairs is not None:  # the user's pairs without GT: predictions only
+            for i in range(len(unlabelled_pairs)):
+                s = unlabelled_pairs[i]
                 d = predict(m, s.left[None].to(cfg.device), s.right[None].to(cfg.device)).disp[0, 0]
                 _save_pred(out / "predictions" / "user_pairs" / f"{s.name}_{tag}.pfm", d.cpu().numpy())
         return res
@@ -176,8 +172,6 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
         log_every=5, device=cfg.device)
     run_dir = out / "selftrain"
     paths = selftrain(st_cfg, run_dir, progress=progress, tensorboard=False)
-    import json
-
     best = json.loads((run_dir / "best_student.json").read_text())
     say(f"[4/4] evaluating the chosen student (step {best['step']}) and the final teacher")
     after = score(load_checkpoint(paths["best_student"], device=cfg.device), "after")
