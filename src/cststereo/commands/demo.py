@@ -13,7 +13,7 @@ Runs the whole method on CPU with the shipped pretrained model, offline:
      computed on those images (no ground truth is used to train or to choose);
   4. evaluates again and writes OUT/report.html, OUT/report.md, OUT/metrics.json and
      OUT/predictions/SET/*.pfm; the report names the checkpoint to keep.
-The full run takes about 10 minutes on 2 cores, --quick under 2 minutes.
+The full run takes about 6 minutes on 2 cores, --quick about 1 minute.
 
 With --left/--right the same job runs on your own rectified pairs (files, folders or globs);
 the teacher then runs on the training crops, so a step costs the same whatever the number
