@@ -11,7 +11,7 @@ $(BIN)/python:
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 $(STAMP): $(BIN)/python pyproject.toml constraints.txt
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev,sgbm]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev,sgbm,export]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -28,7 +28,7 @@ class InstanceNorm2d(nn.InstanceNorm2d):
         super().__init__(num_features, eps=eps, affine=False, track_running_stats=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # B,C,H,W -> B,C,H,W
-        return F.group_norm(x, x.shape[1], eps=self.eps)
+        return F.group_norm(x, self.num_features, eps=self.eps)
 
 
 def make_norm(kind: str, channels: int, groups: int) -> nn.Module:
