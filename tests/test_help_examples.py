@@ -33,11 +33,12 @@ EXTRA = {
     "evaluate": [("", ["--iters", "2", "--no-progress"])],
     "predict": [("", ["--iters", "2", "--no-progress"])],
     "confidence": [("", ["--iters", "2", "--limit", "1", "--no-progress"])],
+    "export": [("", ["--size", "64x96", "--iters", "2"])],
     # the first demo example runs end to end with these; the other two up to the engine (same result)
     "demo": [("", ["--quick", "--steps", "1", "--set", "select_images=1", "--set", "sgbm=false", "--no-progress"])],
 }
 # each command's examples, in this order (dependencies first)
-ORDER = ("synth", "train", "selftrain", "evaluate", "predict", "confidence", "metrics", "demo")
+ORDER = ("synth", "train", "selftrain", "evaluate", "predict", "confidence", "metrics", "export", "demo")
 
 
 def help_examples(command: str) -> list[str]:

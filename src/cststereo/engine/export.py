@@ -207,7 +207,8 @@ class _SizeGuard(nn.Module):
 
 def _write_torchscript(graph: InferenceGraph, path: Path, example, meta: dict) -> None:
     traced = torch.jit.trace(graph, example, check_trace=False)
-    scripted = torch.jit.script(_SizeGuard(traced, graph.height, graph.width))
+    # frozen: the weights become constants (no autograd on the outputs, no parameters to train)
+    scripted = torch.jit.freeze(torch.jit.script(_SizeGuard(traced, graph.height, graph.width).eval()))
     scripted.save(str(path), _extra_files={f"{METADATA_KEY}.json": json.dumps(meta)})
 
 
