@@ -158,6 +158,15 @@ def test_bad_options_are_one_line_errors(argv, message, tmp_path, capsys):
     assert rc == 1 and message in err and len(err.splitlines()) == 1
 
 
+def test_no_verify_skips_the_check(tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert main(["export", "-c", "raft_stereo_tiny-synth", "--format", "torchscript", "--size", "64x64",
+                 "--iters", "2", "--no-verify", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert out.is_file() and "wrote" in text and "verified" not in text
+    assert read_metadata(out)["size"] == [64, 64]
+
+
 def test_graph_refuses_a_non_stereo_model():
     with pytest.raises(ConfigError, match="StereoModel"):
         InferenceGraph(torch.nn.Conv2d(3, 1, 1), 64, 64)

@@ -256,11 +256,12 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(2, "no such file or directory", str(path))
-    if _is_zip(path):
-        files = {f"{METADATA_KEY}.json": ""}
-        with _quiet():
-            torch.jit.load(str(path), map_location="cpu", _extra_files=files)
-        return json.loads(files[f"{METADATA_KEY}.json"] or "{}")
+    if _is_zip(path):  # a TorchScript archive: the extra file is <archive>/extra/cststereo.json
+        import zipfile
+
+        with zipfile.ZipFile(path) as zf:
+            name = next((n for n in zf.namelist() if n.endswith(f"/extra/{METADATA_KEY}.json")), None)
+            return json.loads(zf.read(name)) if name else {}
     require("onnx", what="reading an ONNX file")
     import onnx
 
