@@ -49,6 +49,20 @@ def add_arguments(p) -> None:
     p.add_argument("--scales", default="1.5,1,0.75", help="teacher scales for --confidence (default 1.5,1,0.75)")
     add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
                      "train_scale of a self-trained checkpoint, said when used, else 1)")
+    g = p.add_argument_group("depth and point clouds (see 'Depth' above)")
+    g.add_argument("--calib", default=None, metavar="FILE",
+                   help="calibration: Middlebury/ETH3D calib.txt, KITTI calib_cam_to_cam.txt or a P2:/P3: file, "
+                        "or a folder holding one <name>.txt per pair; writes <name>_depth.pfm (m) and "
+                        "<name>_depth_mm.png (uint16 mm)")
+    g.add_argument("--focal", type=float, default=None, metavar="F", help="focal length in px (instead of --calib)")
+    g.add_argument("--baseline", type=float, default=None, metavar="B", help="baseline in metres (with --focal)")
+    g.add_argument("--doffs", type=float, default=0.0, metavar="D",
+                   help="cx_right - cx_left in px (with --focal; default 0)")
+    g.add_argument("--min-confidence", type=float, default=None, metavar="C",
+                   help="depth unknown where the CST confidence w_soft (0..1) is below C")
+    g.add_argument("--ply", action="store_true",
+                   help="also write <name>.ply: binary coloured point cloud (m) with a 'confidence' (w_soft) "
+                        "vertex property")
     add_runtime_args(p)
 
 
@@ -99,6 +113,7 @@ def run(args) -> int:
     if args.vmax is not None and not args.vmax > 0:
         raise ConfigError(f"--vmax must be > 0 (px), got {args.vmax:g}")
     pairs = _pairs(args.left, args.right)
+    calib_of = _calibration_source(args)
     model = load_model(args)
     facts = checkpoint_facts(args.checkpoint)
     if args.scale is not None:
@@ -139,12 +154,17 @@ def run(args) -> int:
         io.write_pfm(out / f"{name}.pfm", disp)
         if args.kitti:
             io.write_kitti_disparity(out / f"{name}_kitti.png", disp)
-        if args.confidence:
-            _write_confidence(model, left, right, out, name, scales, args.iters, scale)
+        conf = None
+        if args.confidence or args.ply or args.min_confidence is not None:
+            conf = _confidence_maps(model, left, right, scales, args.iters, scale)
+            if args.confidence:
+                _write_confidence(conf, out, name)
         H, W = disp.shape
         at = "" if scale == 1 else f", network at {fmt_size(*working_size(H, W, scale))} (--scale {scale:g})"
         neg = f" ({n_neg} negative pixels written as 0)" if n_neg else ""
         print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}, {times[-1]:.2f} s")
+        if calib_of is not None:
+            _write_depth(args, calib_of(lpath, H, W), disp, conf, left, out, name)
     # the PNGs once every pair is predicted: one colour range for the whole run
     vmax = args.vmax if args.vmax is not None else (run_max if run_max > 0 else 1.0)
     for name in names:
@@ -160,12 +180,81 @@ def run(args) -> int:
     return 0
 
 
-def _write_confidence(model, left, right, out, name, scales, iters, scale: float = 1.0) -> None:
-    """w_rc, w_ic, w_soft (PFM + grey PNG with a bar) at the input size; with ``scale`` != 1 the
-    teacher runs on the resized pair (as the disparity) and the weights are resized back."""
-    import torch.nn.functional as F
+def _calibration_source(args):
+    """None without depth options; else a function (left path, H, W) -> :class:`StereoCalib` for
+    that image (a calibration for another image size is rescaled, with a note)."""
+    from pathlib import Path
+
+    from cststereo.commands._common import fmt_size
+    from cststereo.errors import ConfigError
+    from cststereo.geometry import StereoCalib, read_calib
+
+    focal = args.focal is not None or args.baseline is not None
+    if args.calib is None and not focal:
+        for flag, given in (("--ply", args.ply), ("--min-confidence", args.min_confidence is not None),
+                            ("--doffs", args.doffs != 0.0)):
+            if given:
+                raise ConfigError(f"{flag} needs a calibration: --calib FILE or --focal F --baseline B")
+        return None
+    if args.calib is not None and focal:
+        raise ConfigError("give --calib FILE or --focal F --baseline B, not both")
+    if focal and (args.focal is None or args.baseline is None):
+        raise ConfigError("--focal F (px) and --baseline B (metres) go together")
+    if args.min_confidence is not None and not 0.0 <= args.min_confidence <= 1.0:
+        raise ConfigError(f"--min-confidence must be in 0..1 (w_soft), got {args.min_confidence:g}")
+    noted: set[tuple] = set()
+    one = None if focal or Path(args.calib).is_dir() else read_calib(args.calib)  # errors before the model runs
+
+    def calib_of(lpath: str, height: int, width: int) -> StereoCalib:
+        if focal:
+            return StereoCalib.from_focal(args.focal, args.baseline, args.doffs, width=width, height=height)
+        path = Path(args.calib)
+        if one is None:
+            stem = Path(lpath).stem
+            names = [f"{stem}.txt", f"{stem.rsplit('_', 1)[0]}.txt"]  # KITTI 000000_10.png -> 000000.txt
+            path = next((path / n for n in names if (path / n).is_file()), path / names[0])
+        cal, resized = (one or read_calib(path)).for_image(width, height)
+        if resized and (path, height, width) not in noted:
+            noted.add((path, height, width))
+            print(f"cststereo predict: note: {path} is for another image size; scaled to {fmt_size(height, width)}: "
+                  f"{cal.describe()}")
+        return cal
+
+    return calib_of
+
+
+def _write_depth(args, cal, disp, conf, left, out, name) -> None:
+    """<name>_depth.pfm (m, +inf unknown), <name>_depth_mm.png (uint16 mm, 0 unknown), <name>.ply."""
+    import numpy as np
 
     from cststereo import io
+    from cststereo.geometry import DEPTH_PNG_MAX_M, depth_from_disparity, point_cloud, write_depth_png, write_ply
+
+    w_soft = None if conf is None else conf["w_soft"]
+    depth, known = depth_from_disparity(disp, cal, w_soft, args.min_confidence)
+    io.write_pfm(out / f"{name}_depth.pfm", depth)
+    far = write_depth_png(out / f"{name}_depth_mm.png", depth, known)
+    z = depth[known]
+    rng = f"{np.percentile(z, 1):.2f}..{np.percentile(z, 99):.2f} m (1st..99th percentile)" if z.size else "none"
+    why = "d <= 0" + ("" if args.min_confidence is None else f" or w_soft < {args.min_confidence:g}")
+    line = f"  depth: {100 * known.mean():.1f} % known ({why} = unknown), {rng}"
+    if far:
+        line += f"; {far} pixels beyond {DEPTH_PNG_MAX_M} m are 0 in the mm PNG (kept in the PFM)"
+    if args.ply:
+        pts, idx = point_cloud(depth, cal, known)
+        rgb = np.clip(np.round(left[0].permute(1, 2, 0).cpu().numpy()), 0, 255).astype(np.uint8).reshape(-1, 3)
+        write_ply(out / f"{name}.ply", pts, rgb[idx], {"confidence": w_soft.reshape(-1)[idx].astype(np.float32)},
+                  comments=("cststereo predict: metres, left camera frame (x right, y down, z forward)",
+                            f"calibration: {cal.describe()}"))
+        line += f"; {len(pts)} points in {name}.ply"
+    print(line)
+
+
+def _confidence_maps(model, left, right, scales, iters, scale: float = 1.0) -> dict:
+    """w_rc, w_ic, w_soft (H,W float32 numpy) at the input size; with ``scale`` != 1 the teacher
+    runs on the resized pair (as the disparity) and the weights are resized back."""
+    import torch.nn.functional as F
+
     from cststereo.engine.evaluate import working_size
     from cststereo.selftrain.teacher import FilterConfig, teacher_pass
 
@@ -175,11 +264,20 @@ def _write_confidence(model, left, right, out, name, scales, iters, scale: float
         left, right = (F.interpolate(x, size=(h, w), mode="bilinear", antialias=True, align_corners=False)
                        .clamp_(0.0, 255.0) for x in (left, right))
     t = teacher_pass(model, left, right, FilterConfig(scales=scales, iters=iters))
+    maps = {}
     for key in ("w_rc", "w_ic", "w_soft"):
         m = getattr(t, key).float()
         if (h, w) != (H, W):
             m = F.interpolate(m, size=(H, W), mode="bilinear", align_corners=False).clamp_(0.0, 1.0)
-        arr = m[0, 0].cpu().numpy()
+        maps[key] = m[0, 0].cpu().numpy()
+    return maps
+
+
+def _write_confidence(maps: dict, out, name) -> None:
+    """The confidence maps as PFM + grey PNG with a bar."""
+    from cststereo import io
+
+    for key, arr in maps.items():
         io.write_pfm(out / f"{name}_{key}.pfm", arr)
         io.write_confidence_png(out / f"{name}_{key}.png", arr,
                                 label=f"{key}: white 1 = trusted, black 0 = rejected")
