@@ -101,6 +101,14 @@ def scratch(tmp_path, monkeypatch):
     disp = io.read_pfm(tmp_path / "my_pairs" / "disp" / "000000.pfm")
     io.write_pfm(scene / "disp0GT.pfm", disp)
     io.write_image(scene / "mask0nocc.png", np.full(disp.shape, 255, np.uint8))
+    # its test split (for the --submit examples) and a calib.txt for the depth examples (Middlebury
+    # format, for twice the size of im0.png: predict rescales it)
+    test_scene = tmp_path / "MiddEval3" / "testH" / "Toy"
+    test_scene.mkdir(parents=True)
+    for name in ("im0.png", "im1.png"):
+        (test_scene / name).write_bytes((scene / name).read_bytes())
+    (tmp_path / "calib.txt").write_text("cam0=[200 0 95.5; 0 200 63.5; 0 0 1]\ncam1=[200 0 99.5; 0 200 63.5; 0 0 1]\n"
+                                        "doffs=4\nbaseline=120\nwidth=192\nheight=128\nndisp=64\nvmin=2\nvmax=60\n")
     for side in ("left", "right"):
         d = tmp_path / "Holopix50k" / "train" / side
         d.mkdir(parents=True)

@@ -14,6 +14,17 @@ Examples:
   cststereo evaluate -c raftstereo-middlebury.pth --model raft_stereo --dataset middlebury2014 \\
       --root MiddEval3 --data resolution=H --benchmark middlebury-script
   cststereo evaluate -c runs/cst/best_student.safetensors --dataset folder --root my_pairs --out eval_out --scale 0.5
+  cststereo evaluate -c raft_stereo_tiny-synth --submit middlebury --root MiddEval3 --data resolution=H --out submit_mb
+  cststereo evaluate --check-submission submit_mb --submit middlebury --root MiddEval3 --data resolution=H
+
+Benchmark submissions (--submit kitti2015|kitti2012|middlebury|eth3d --out DIR) predict the
+benchmark's test split (the reader's split=testing/test unless --data split=... says otherwise)
+and write the official layout into DIR, with the network time of each pair measured:
+  kitti2015, kitti2012: DIR/disp_0/NNNNNN_10.png (uint16, d * 256)
+  middlebury:           DIR/<split><res>/<Scene>/disp0<NAME>.pfm + time<NAME>.txt (seconds)
+  eth3d:                DIR/low_res_two_view/<scene>.pfm + <scene>.txt ('runtime <seconds>')
+The folder is checked afterwards; --check-submission DIR checks any folder (with --root also
+against the dataset's pairs and image sizes; no checkpoint needed). Zip DIR's contents to upload.
 """
 
 
@@ -25,11 +36,11 @@ DATASET_NAMES = ("eth3d", "folder", "holopix50k", "instereo2k", "kitti2012", "ki
 def add_arguments(p) -> None:
     from cststereo.commands._common import add_model_args, add_runtime_args, add_scale_arg
 
-    add_model_args(p)
+    add_model_args(p, required=False)
     add_scale_arg(p, "the prediction is resized back and scored at the dataset's size in its pixels "
                      "(--data scale=S instead resizes the ground truth too and scores at the reduced size); "
                      "default 1")
-    p.add_argument("--dataset", required=True,
+    p.add_argument("--dataset", default=None,
                    help="registered dataset: " + ", ".join(DATASET_NAMES) + " (folder: --root DIR with left/, "
                         "right/, disp/, paired by name; pairs: files, --data left=L.png --data right=R.png "
                         "--data gt=G.pfm, or JSON lists)")
@@ -45,6 +56,14 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="folder for metrics.json and per-image predictions")
     p.add_argument("--save-predictions", action="store_true", help="write each prediction as PFM into --out")
     p.add_argument("--json", action="store_true", help="print the aggregate as JSON instead of a table")
+    g = p.add_argument_group("benchmark submissions (see above)")
+    g.add_argument("--submit", default=None, metavar="BENCHMARK",
+                   help="write a submission for kitti2015, kitti2012, middlebury or eth3d into --out "
+                        "(its test split; --dataset is implied)")
+    g.add_argument("--name", default=None,
+                   help="method name in MiddEval3 file names disp0<NAME>.pfm, time<NAME>.txt (default CST)")
+    g.add_argument("--check-submission", default=None, metavar="DIR",
+                   help="check DIR against the --submit benchmark's layout (exit 1 on problems)")
     add_runtime_args(p)
 
 
@@ -59,11 +78,19 @@ def run(args) -> int:
     from cststereo.config import parse_overrides
     from cststereo.data.registry import build_dataset
     from cststereo.engine.evaluate import evaluate, format_table
+    from cststereo.errors import ConfigError
 
     setup_runtime(args)
     kwargs = parse_overrides(args.data)
     if args.root is not None:
         kwargs["root"] = args.root
+    if args.submit is not None or args.check_submission is not None:
+        from cststereo.commands._submission import run_submission
+
+        return run_submission(args, kwargs)
+    for flag, value in (("--checkpoint/-c", args.checkpoint), ("--dataset", args.dataset)):
+        if value is None:
+            raise ConfigError(f"evaluate needs {flag} (or --submit / --check-submission)")
     dataset = build_dataset(args.dataset, **kwargs)
     model = load_model(args)
     facts = checkpoint_facts(args.checkpoint)

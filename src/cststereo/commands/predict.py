@@ -1,7 +1,7 @@
 """``cststereo predict``: disparity (and confidence) for a pair or for folders of pairs."""
 from __future__ import annotations
 
-HELP = "predict disparity for a stereo pair or folders/globs of pairs (PFM + colour PNG)"
+HELP = "predict disparity for a stereo pair or folders/globs of pairs (PFM + colour PNG; depth and PLY with --calib)"
 DESCRIPTION = """\
 Predict the left view's disparity for rectified stereo pairs. For each pair writes
 <name>.pfm (float disparity in pixels), <name>.png (colourised, with a colour bar giving the
@@ -23,10 +23,23 @@ network's working scale) lies above the range the model was trained on, where kn
 --left/--right take a file each, a folder each or quoted globs; pairs are matched by name: the
 same file stem, or stems that differ only in _L/_R, left/right, im0/im1 or view1/view5.
 
+Depth: --calib FILE (Middlebury/ETH3D calib.txt, KITTI calib_cam_to_cam.txt or a P2:/P3: file;
+a folder: <name>.txt per pair, KITTI 000000_10.png -> 000000.txt) or --focal F (px) --baseline B
+(metres) [--doffs D (px)] also writes <name>_depth.pfm (metres, +inf = unknown) and
+<name>_depth_mm.png (uint16 millimetres, 0 = unknown) with depth = f * B / (d + doffs); unknown
+where d <= 0 or, with --min-confidence C, where the CST confidence w_soft is below C. --ply writes
+<name>.ply, a binary coloured point cloud in metres (left camera: x right, y down, z forward)
+with the w_soft confidence as a vertex property (MeshLab, Open3D, CloudCompare). A calibration
+for another image size (calib.txt width/height, KITTI S_rect_02) is rescaled to the image (fx,
+cx, doffs by the width ratio, fy, cy by the height ratio; a note says so); --scale needs nothing:
+the disparities come back in the input image's pixels.
+
 Examples:
   cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred
   cststereo predict -c runs/cst/best_student.safetensors --left 'data/left/*.png' --right 'data/right/*.png' --out pred --kitti
   cststereo predict -c raft_stereo_tiny-synth --left my_pairs/left --right my_pairs/right --out pred_half --scale 0.5 --confidence
+  cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred_depth --calib calib.txt --ply --min-confidence 0.5
+  cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred_depth --focal 721.5 --baseline 0.54
 """
 
 
