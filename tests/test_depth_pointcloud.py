@@ -167,6 +167,19 @@ def test_ply_writer_round_trip_and_errors(tmp_path):
         write_ply(tmp_path / "bad.ply", pts, properties={"bad name": conf})
 
 
+def test_ply_bytes_equal_plyfiles(tmp_path):
+    """fixtures/plyfile_5_points.ply was written by plyfile 1.1.5 (outside the repo, from these
+    arrays, binary little-endian): our writer produces the same bytes."""
+    from pathlib import Path
+
+    pts = np.arange(15, dtype=np.float32).reshape(5, 3) * 0.5 - 1.0
+    rgb = (np.arange(15).reshape(5, 3) * 17 % 256).astype(np.uint8)
+    conf = np.linspace(0, 1, 5, dtype=np.float32)
+    ref = Path(__file__).parent / "fixtures" / "plyfile_5_points.ply"
+    write_ply(tmp_path / "ours.ply", pts, rgb, {"confidence": conf}, comments=("written by plyfile 1.1.5",))
+    assert (tmp_path / "ours.ply").read_bytes() == ref.read_bytes()
+
+
 # ----------------------------------------------------------------------------------------------
 # the command line
 
