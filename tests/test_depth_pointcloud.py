@@ -114,7 +114,8 @@ def test_calibration_formats(tmp_path):
         f"S_rect_02: 1.242000e+03 3.750000e+02\nP_rect_02: {p2}\nS_rect_03: 1.242000e+03 3.750000e+02\n"
         f"P_rect_03: {p3}\n")
     k15 = read_calib(tmp_path / "cam_to_cam.txt")
-    assert k15.baseline == pytest.approx((44.85728 + 339.5242) / 721.5377) and k15.baseline == pytest.approx(0.5327, abs=1e-4)
+    assert k15.baseline == pytest.approx((44.85728 + 339.5242) / 721.5377)
+    assert k15.baseline == pytest.approx(0.5327, abs=1e-4)
     assert (k15.fx, k15.cx, k15.cy, k15.doffs, k15.width, k15.height) == (721.5377, 609.5593, 172.854, 0.0, 1242, 375)
     # KITTI 2012 / object calib: P0..P3 lines, no size
     (tmp_path / "000000.txt").write_text(f"P0: {p2}\nP1: {p3}\nP2: {p2}\nP3: {p3}\nTr: {p2}\n")

@@ -3,7 +3,6 @@ import re
 
 import numpy as np
 import pytest
-import torch
 
 from cststereo import io
 from cststereo.cli import main
@@ -127,7 +126,8 @@ def test_checker_finds_what_the_benchmarks_would_reject(trees, tmp_path, capsys)
                            expected=expected_pairs(build_dataset("eth3d", root=trees / "eth3d", split="test",
                                                                  labels=False), "eth3d"))
     text = "\n".join(rep.problems)
-    assert "NaN" in text and "'runtime <seconds>'" in text and "1 pairs of the dataset have no prediction: tunnel_2s" in text
+    assert "NaN" in text and "'runtime <seconds>'" in text
+    assert "1 pairs of the dataset have no prediction: tunnel_2s" in text
     # Middlebury: a scene without a time file; two method names need --name
     m = tmp_path / "m" / "testH" / "Australia"
     m.mkdir(parents=True)

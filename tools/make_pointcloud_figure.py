@@ -69,7 +69,8 @@ def main() -> None:
     both = gt_known & np.isfinite(depth)
     err = np.abs(depth[both] - gt_depth[both])
     rel = err / gt_depth[both]
-    print(f"depth error vs ground truth on {both.mean() * 100:.1f} % of the pixels: median {np.median(err) * 100:.1f} cm, "
+    print(f"depth error vs ground truth on {both.mean() * 100:.1f} % of the pixels: "
+          f"median {np.median(err) * 100:.1f} cm, "
           f"mean {err.mean() * 100:.1f} cm, median relative {np.median(rel) * 100:.2f} %, "
           f"share within 5 %: {(rel < 0.05).mean() * 100:.1f} %")
     gt_pts, gt_idx = point_cloud(gt_depth, calib, gt_known)

@@ -71,5 +71,6 @@ def run_submission(args, kwargs: dict) -> int:
     rep = check_submission(args.out, bench, name=name, expected=expected)
     rc = _print_check(rep, args.out)
     if rc:
-        print(f"cststereo evaluate: the folder {args.out} fails the {bench} check (it held other files?)", file=sys.stderr)
+        print(f"cststereo evaluate: the folder {args.out} fails the {bench} check (it held other files?)",
+              file=sys.stderr)
     return rc

@@ -262,7 +262,8 @@ def _check_middlebury(folder: Path, rep: SubmissionCheck, found: dict, name: str
              if (m := re.fullmatch(r"disp0(.+)\.pfm", f.name))}
     if name is None:
         if len(names) != 1:
-            rep.problems.append(f"the scene folders hold {len(names)} method names ({', '.join(sorted(names)) or 'none'}); "
+            listed = ", ".join(sorted(names)) or "none"
+            rep.problems.append(f"the scene folders hold {len(names)} method names ({listed}); "
                                 "give the one to check (--name)")
             return
         name = names.pop()
