@@ -69,7 +69,7 @@ def add_arguments(p) -> None:
                         "<name>_depth_mm.png (uint16 mm)")
     g.add_argument("--focal", type=float, default=None, metavar="F", help="focal length in px (instead of --calib)")
     g.add_argument("--baseline", type=float, default=None, metavar="B", help="baseline in metres (with --focal)")
-    g.add_argument("--doffs", type=float, default=0.0, metavar="D",
+    g.add_argument("--doffs", type=float, default=None, metavar="D",
                    help="cx_right - cx_left in px (with --focal; default 0)")
     g.add_argument("--min-confidence", type=float, default=None, metavar="C",
                    help="depth unknown where the CST confidence w_soft (0..1) is below C")
@@ -202,17 +202,18 @@ def _calibration_source(args):
     from cststereo.errors import ConfigError
     from cststereo.geometry import StereoCalib, read_calib
 
-    focal = args.focal is not None or args.baseline is not None
+    focal = args.focal is not None or args.baseline is not None or args.doffs is not None
     if args.calib is None and not focal:
-        for flag, given in (("--ply", args.ply), ("--min-confidence", args.min_confidence is not None),
-                            ("--doffs", args.doffs != 0.0)):
+        for flag, given in (("--ply", args.ply), ("--min-confidence", args.min_confidence is not None)):
             if given:
                 raise ConfigError(f"{flag} needs a calibration: --calib FILE or --focal F --baseline B")
         return None
     if args.calib is not None and focal:
-        raise ConfigError("give --calib FILE or --focal F --baseline B, not both")
+        raise ConfigError("give --calib FILE or --focal F --baseline B [--doffs D], not both")
     if focal and (args.focal is None or args.baseline is None):
         raise ConfigError("--focal F (px) and --baseline B (metres) go together")
+    if focal and not (args.focal > 0 and args.baseline > 0):
+        raise ConfigError(f"--focal and --baseline must be > 0, got {args.focal:g} px and {args.baseline:g} m")
     if args.min_confidence is not None and not 0.0 <= args.min_confidence <= 1.0:
         raise ConfigError(f"--min-confidence must be in 0..1 (w_soft), got {args.min_confidence:g}")
     noted: set[tuple] = set()
@@ -220,7 +221,7 @@ def _calibration_source(args):
 
     def calib_of(lpath: str, height: int, width: int) -> StereoCalib:
         if focal:
-            return StereoCalib.from_focal(args.focal, args.baseline, args.doffs, width=width, height=height)
+            return StereoCalib.from_focal(args.focal, args.baseline, args.doffs or 0.0, width=width, height=height)
         path = Path(args.calib)
         if one is None:
             stem = Path(lpath).stem
