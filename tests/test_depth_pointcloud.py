@@ -78,6 +78,12 @@ def test_fronto_parallel_plane_gives_points_on_that_plane(tmp_path):
     assert write_depth_png(tmp_path / "d.png", depth, known) == 0
     mm, valid = io.read_disparity(tmp_path / "d.png", scale=1.0)
     assert valid.all() and (mm == 2500).all()
+    # beyond 65.535 m a uint16 mm PNG cannot hold the depth: 0 (unknown) there, counted
+    far = depth.copy()
+    far[:2] = 70.0
+    assert write_depth_png(tmp_path / "far.png", far, known) == 2 * W
+    mm, valid = io.read_disparity(tmp_path / "far.png", scale=1.0)
+    assert not valid[:2].any() and (mm[2:] == 2500).all()
 
 
 def test_slanted_plane_gives_its_normal_and_unknown_pixels_are_left_out():
@@ -267,6 +273,26 @@ def test_predict_min_confidence_scale_and_a_calibration_for_the_full_size(pair, 
     assert _predict(pair, pair / "focal", "--focal", str(FX), "--baseline", str(B), "--doffs", str(DOFFS)) == 0
     d = io.read_pfm(pair / "focal" / "000000.pfm")
     np.testing.assert_allclose(io.read_pfm(pair / "focal" / "000000_depth.pfm"), FX * B / (d + DOFFS), rtol=1e-5)
+
+
+def test_predict_calib_folder_finds_each_kitti_frames_file(pair, tmp_path):
+    """--calib DIR: 000000_10.png uses DIR/000000.txt (KITTI's per-frame calibration files)."""
+    left, right = tmp_path / "image_2", tmp_path / "image_3"
+    for side, d in (("left", left), ("right", right)):
+        d.mkdir()
+        (d / "000000_10.png").write_bytes((pair / "pairs" / side / "000000.png").read_bytes())
+    calib = tmp_path / "calib"
+    calib.mkdir()
+    p2 = f"{FX} 0 {CX} 0 0 {FY} {CY} 0 0 0 1 0"
+    p3 = f"{FX} 0 {CX + DOFFS} {-FX * B} 0 {FY} {CY} 0 0 0 1 0"
+    (calib / "000000.txt").write_text(f"P0: {p2}\nP1: {p3}\nP2: {p2}\nP3: {p3}\n")
+    assert main(["predict", "-c", "raft_stereo_tiny-synth", "--left", str(left), "--right", str(right),
+                 "--out", str(tmp_path / "out"), "--iters", "3", "--no-progress", "--threads", "1",
+                 "--calib", str(calib)]) == 0
+    d = io.read_pfm(tmp_path / "out" / "000000_10.pfm")
+    z = io.read_pfm(tmp_path / "out" / "000000_10_depth.pfm")
+    ok = d > 0
+    np.testing.assert_allclose(z[ok], FX * B / (d[ok] + DOFFS), rtol=1e-5)
 
 
 @pytest.mark.parametrize("extra, message", [
