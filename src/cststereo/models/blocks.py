@@ -60,10 +60,11 @@ class ResidualBlock(nn.Module):
     """Two 3x3 conv+norm+relu with a skip; a 1x1 projection when stride or width changes.
 
     As in the authors' code the projection's norm is registered twice (``norm3`` and
-    ``downsample.1``), so checkpoints carry both keys.
+    ``downsample.1``), so checkpoints carry both keys. ``project=True`` builds the projection
+    even at stride 1 and equal widths (CREStereo's blocks always have one).
     """
 
-    def __init__(self, in_planes: int, planes: int, *, norm: str, stride: int = 1):
+    def __init__(self, in_planes: int, planes: int, *, norm: str, stride: int = 1, project: bool = False):
         super().__init__()
         self.conv1 = nn.Conv2d(in_planes, planes, kernel_size=3, padding=1, stride=stride)
         self.conv2 = nn.Conv2d(planes, planes, kernel_size=3, padding=1)
@@ -72,7 +73,7 @@ class ResidualBlock(nn.Module):
         self.norm1 = make_norm(norm, planes, groups)
         self.norm2 = make_norm(norm, planes, groups)
         self.downsample: nn.Module | None = None
-        if stride != 1 or in_planes != planes:
+        if project or stride != 1 or in_planes != planes:
             self.norm3 = make_norm(norm, planes, groups)
             self.downsample = nn.Sequential(nn.Conv2d(in_planes, planes, kernel_size=1, stride=stride),
                                             self.norm3)

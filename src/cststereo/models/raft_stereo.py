@@ -26,22 +26,23 @@ from cststereo.models.update import BasicMultiUpdateBlock
 
 
 def convex_upsample(flow: torch.Tensor, mask: torch.Tensor, factor: int) -> torch.Tensor:
-    """Upsample flow B,1,h,w to B,1,fh,fw as a convex combination of its 3x3 neighbourhood.
+    """Upsample flow B,C,h,w to B,C,fh,fw as a convex combination of its 3x3 neighbourhood.
 
-    mask: B,9*f*f,h,w logits (channel = k*f*f + dy*f + dx, k the 3x3 neighbour, row-major).
-    The flow is multiplied by f first (low-res pixels -> full-res pixels); outside the map the
-    neighbours are 0 (as in the authors' ``F.unfold`` with zero padding).
+    mask: B,9*f*f,h,w logits (channel = k*f*f + dy*f + dx, k the 3x3 neighbour, row-major),
+    shared by the C channels. The flow is multiplied by f first (low-res pixels -> full-res
+    pixels); outside the map the neighbours are 0 (as in the authors' ``F.unfold`` with zero
+    padding).
     """
-    b, _, h, w = flow.shape
-    weights = torch.softmax(mask.view(b, 9, factor * factor, h * w), dim=1)  # B,9,ff,hw
-    neigh = F.unfold(factor * flow, [3, 3], padding=1).view(b, 9, 1, h * w)
+    b, c, h, w = flow.shape
+    weights = torch.softmax(mask.view(b, 1, 9, factor * factor, h * w), dim=2)  # B,1,9,ff,hw
+    neigh = F.unfold(factor * flow, [3, 3], padding=1).view(b, c, 9, 1, h * w)
     if torch.is_grad_enabled() and (flow.requires_grad or mask.requires_grad):
-        up = (weights * neigh).sum(dim=1)  # B,ff,hw
+        up = (weights * neigh).sum(dim=2)  # B,C,ff,hw
     else:  # inference: accumulate in place, no 9x temporary (measured ~25 % faster)
-        up = weights[:, 0] * neigh[:, 0]
+        up = weights[:, :, 0] * neigh[:, :, 0]
         for k in range(1, 9):
-            up.addcmul_(weights[:, k], neigh[:, k])
-    return up.view(b, factor, factor, h, w).permute(0, 3, 1, 4, 2).reshape(b, 1, factor * h, factor * w)
+            up.addcmul_(weights[:, :, k], neigh[:, :, k])
+    return up.view(b, c, factor, factor, h, w).permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
 
 
 class RAFTStereo(StereoModel):
