@@ -38,6 +38,9 @@ from cststereo.models.registry import check_overrides, register_model
 PROTOCOLS = ("two_pass", "single")
 GROUPS = 4  # AGCL correlation groups
 SEARCH = 9  # window size: 1x9 or 3x3
+# The stage hand-offs multiply the (negative) flow by -scale: the sign flips at each hand-off,
+# megvii-research/CREStereo issue #54. The released weights were trained with it; kept as is.
+HANDOFF_SIGN = -1.0
 
 
 # ---------------------------------------------------------------------- features
@@ -375,7 +378,7 @@ class CREStereo(StereoModel):
                     flow = torch.zeros(b, 2, h4, w4, device=fmap1.device)
                     break
                 if flow.shape[-2:] != f1.shape[-2:]:  # hand-off from the 1/16 stage's x4 map
-                    flow = -(f1.shape[2] / flow.shape[2]) * _resize(flow, f1.shape[-2:])
+                    flow = HANDOFF_SIGN * (f1.shape[2] / flow.shape[2]) * _resize(flow, f1.shape[-2:])
                 for itr in range(iters // 2):
                     flow = flow.detach()
                     corr = corr_offset(f1, f2, flow, offset, small=itr % 2 == 1)
@@ -385,7 +388,7 @@ class CREStereo(StereoModel):
                     preds.append(-k * _resize(up, (k * up.shape[2], k * up.shape[3])))
                 flow = up
             if flow.shape[-2:] != (h4, w4):
-                flow = -(h4 / flow.shape[2]) * _resize(flow, (h4, w4))
+                flow = HANDOFF_SIGN * (h4 / flow.shape[2]) * _resize(flow, (h4, w4))
         else:
             flow = flow_init
         n_coarse, lowres = len(preds), []
