@@ -194,3 +194,16 @@ def test_protocol_and_divisor_must_fit():
     left = torch.rand(1, 3, 40, 40) * 255  # padded to 48x48: fine for the single call
     with torch.no_grad():
         assert m(left, left, iters=2).disp.shape == (1, 1, 40, 40)
+
+
+def test_convex_upsample_channels_share_the_mask():
+    from cststereo.models.raft_stereo import convex_upsample
+
+    g = torch.Generator().manual_seed(1)
+    flow, mask = torch.randn(2, 2, 3, 5, generator=g), torch.randn(2, 144, 3, 5, generator=g)
+    with torch.no_grad():
+        both = convex_upsample(flow, mask, 4)
+    assert both.shape == (2, 2, 12, 20)
+    for c in range(2):
+        assert torch.allclose(both[:, c:c + 1], convex_upsample(flow[:, c:c + 1], mask, 4), atol=1e-6)
+    assert torch.allclose(convex_upsample(flow, mask.requires_grad_(True), 4).detach(), both, atol=1e-5)

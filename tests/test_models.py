@@ -37,6 +37,25 @@ def model(request) -> StereoModel:
     return create_model(request.param).eval()
 
 
+@pytest.fixture(scope="module", params=[n for n in list_models() if n.startswith("raft_stereo")])
+def raft_model(request) -> StereoModel:
+    torch.manual_seed(0)
+    return create_model(request.param).eval()
+
+
+def _is_crestereo(model) -> bool:
+    return model.name.startswith("crestereo")
+
+
+def _trained_parts(model) -> list:
+    """Sub-modules of every part of the network that a training loss must reach."""
+    if _is_crestereo(model):
+        return [model.fnet.conv1, model.update_block.gru, model.update_block.mask, model.self_att_fn,
+                model.cross_att_fn, model.conv_offset_16, model.conv_offset_8]
+    feature_net = model.conv2 if model.shared_backbone else model.fnet
+    return [model.cnet.conv1, feature_net, model.update_block.gru08, model.update_block.mask]
+
+
 # ---------------------------------------------------------------------- registry
 def test_registry_lists_presets_and_rejects_unknown_names():
     assert {"raft_stereo", "raft_stereo_realtime", "raft_stereo_tiny"} <= set(list_models())
@@ -79,7 +98,8 @@ def test_output_contract_on_odd_sizes(model):
         out = model(left, right, iters=3)
     assert isinstance(out, StereoOutput)
     assert out.disp.shape == (2, 1, 35, 47) and out.disp.dtype == torch.float32
-    assert len(out.disp_iters) == 3 and all(d.shape == (2, 1, 35, 47) for d in out.disp_iters)
+    n = model.num_predictions(3)  # RAFT-Stereo: 3; CREStereo: every level's, both passes
+    assert len(out.disp_iters) == n and all(d.shape == (2, 1, 35, 47) for d in out.disp_iters)
     assert torch.equal(out.disp, out.disp_iters[-1])
     assert torch.isfinite(out.disp).all()
     f = out.aux["factor"]
@@ -88,7 +108,9 @@ def test_output_contract_on_odd_sizes(model):
     assert [tuple(d.shape) for d in out.aux["disp_lowres_iters"]] == [(2, 1, ph, pw)] * 3
     assert out.aux["fmap1"].shape == (2, model.config["feature_dim"], ph, pw) == out.aux["fmap2"].shape
     assert out.aux["pad"] == centred_padding(35, 47, 32) == (8, 9, 14, 15)
-    assert out.aux["corr_scale"] == pytest.approx(model.config["feature_dim"] ** -0.5)
+    # RAFT-Stereo scales the dot product by 1/sqrt(C); CREStereo's AGCL takes the channel mean
+    power = -1.0 if _is_crestereo(model) else -0.5
+    assert out.aux["corr_scale"] == pytest.approx(model.config["feature_dim"] ** power)
     # full-res prediction after each iteration = convex upsampling of that iteration's low-res one:
     # its mean over the (unpadded) image tracks f * low-res mean closely for every iteration
     assert not torch.allclose(out.disp_iters[0], out.disp_iters[-1])
@@ -100,8 +122,8 @@ def test_default_iterations_follow_the_mode(model):
     model.train_iters, model.eval_iters = 2, 3
     try:
         with torch.no_grad():
-            assert len(model.eval()(left, right).disp_iters) == 3
-            assert len(model.train()(left, right).disp_iters) == 2
+            assert len(model.eval()(left, right).disp_iters) == model.num_predictions(3)
+            assert len(model.train()(left, right).disp_iters) == model.num_predictions(2)
     finally:
         model.train_iters, model.eval_iters = saved
         model.eval()
@@ -112,12 +134,11 @@ def test_train_mode_same_type_and_gradients_reach_encoders(model):
     model.train()
     try:
         out = model(left, right, iters=2)
-        assert isinstance(out, StereoOutput) and len(out.disp_iters) == 2
+        assert isinstance(out, StereoOutput) and len(out.disp_iters) == model.num_predictions(2)
         assert out.disp.shape == (1, 1, 32, 64) and torch.equal(out.disp, out.disp_iters[-1])
         model.zero_grad(set_to_none=True)
         sum(d.mean() for d in out.disp_iters).backward()
-        feature_net = model.conv2 if model.shared_backbone else model.fnet
-        for part in (model.cnet.conv1, feature_net, model.update_block.gru08, model.update_block.mask):
+        for part in _trained_parts(model):
             grads = [p.grad for p in part.parameters()]
             assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
     finally:
@@ -136,7 +157,8 @@ def test_padding_is_replicate_and_centred(model):
     assert torch.allclose(small, big[..., t:big.shape[-2] - b, l:big.shape[-1] - r], atol=1e-5)
 
 
-def test_reg_and_alt_agree(model):
+def test_reg_and_alt_agree(raft_model):
+    model = raft_model
     alt = create_model(model.name, **{**model.config, "corr_implementation": "alt"}).eval()
     alt.load_state_dict(model.state_dict())
     switched = create_model(model.name, **model.config)
@@ -175,10 +197,17 @@ def test_disp_init_starts_the_iterations(model):
     left, right = pair(1, 32, 64)
     f = model.factor
     init = torch.full((1, 1, 32 // f, 64 // f), 2.0)
-    with torch.no_grad():
-        zero = model(left, right, iters=1, disp_init=torch.zeros_like(init))
-        plain = model(left, right, iters=1)
-        moved = model(left, right, iters=1, disp_init=init)
+    saved = getattr(model, "protocol", None)
+    if saved is not None:  # CREStereo: the single call with iters=1 is the 1/4 stage from zero
+        model.protocol = "single"
+    try:
+        with torch.no_grad():
+            zero = model(left, right, iters=1, disp_init=torch.zeros_like(init))
+            plain = model(left, right, iters=1)
+            moved = model(left, right, iters=1, disp_init=init)
+    finally:
+        if saved is not None:
+            model.protocol = saved
     assert torch.allclose(zero.disp, plain.disp, atol=1e-6)
     assert not torch.allclose(moved.disp, plain.disp, atol=1e-3)
 

@@ -111,6 +111,10 @@ class StereoModel(nn.Module):
             raise InputError(f"images of {h}x{w} are too small for {self.name or type(self).__name__}: "
                              f"the minimum is {self.min_size}x{self.min_size} pixels")
 
+    def num_predictions(self, iters: int) -> int:
+        """len(disp_iters) of a call with ``iters`` update iterations in the current mode."""
+        return int(iters)
+
     def num_parameters(self) -> int:
         """Number of parameters (duplicated registrations counted once)."""
         return sum(p.numel() for p in self.parameters())
