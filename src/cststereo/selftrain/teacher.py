@@ -88,8 +88,9 @@ class TeacherOutput:
     """Pseudo-labels of one batch; every tensor is B,1,H,W float32, detached.
 
     disp: P^O (the scale-1 pass); preds_by_scale: back-resized predictions in original px;
-    iters: P^1..P^n of the scale-1 pass; w_rc/sigma and w_soft = w_rc * w_ic are None when
-    MRPCF was not computed; weight: the training weight for ``cfg.mode``/``cfg.filter``;
+    iters: P^1..P^n of the scale-1 pass (from ``aux["finest_start"]`` on: a cascaded model's
+    finest level, e.g. CREStereo's 1/4 iterations of its final pass); w_rc/sigma and
+    w_soft = w_rc * w_ic are None when MRPCF was not computed; weight: the training weight for ``cfg.mode``/``cfg.filter``;
     extras: ``disp_right``, ``lrc_diff``, ``w_lrc``, ``dde_conf``, ``w_dde`` when computed,
     ``cap_exceed_frac`` (float) for models with a ``max_disp``.
     """
@@ -265,7 +266,8 @@ def teacher_pass(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
             preds[s], out = _predict_at_scale(model, left, right, s, cfg.iters)
             if s == 1.0:
                 out_o = out
-        iters = [d.float() for d in out_o.disp_iters]
+        # IPCF: the finest level's iterations (a cascade such as CREStereo marks where they start)
+        iters = [d.float() for d in out_o.disp_iters[int(out_o.aux.get("finest_start", 0)):]]
         if cfg.needs("lrc"):
             extras["disp_right"] = predict_right(model, left, right, cfg.iters)
         if cfg.needs("dde") and (cfg.filter == "dde" or _has_features(out_o)):
