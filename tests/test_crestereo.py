@@ -113,7 +113,8 @@ def test_the_fixture_catches_a_broken_model(parity, ported, monkeypatch):
 # ---------------------------------------------------------------------- checkpoints
 def test_port_checkpoint_keys_and_errors(parity, tmp_path):
     meta, _, sd = parity
-    model = create_model("crestereo")
+    with torch.device("meta"):
+        model = create_model("crestereo")
     assert len(sd) == 94 and model.num_parameters() == 5_432_948
     assert {k: tuple(v.shape) for k, v in model.state_dict().items()} == {k: tuple(v.shape) for k, v in sd.items()}
     plain = tmp_path / "plain.pth"
@@ -207,3 +208,44 @@ def test_convex_upsample_channels_share_the_mask():
     for c in range(2):
         assert torch.allclose(both[:, c:c + 1], convex_upsample(flow[:, c:c + 1], mask, 4), atol=1e-6)
     assert torch.allclose(convex_upsample(flow, mask.requires_grad_(True), 4).detach(), both, atol=1e-5)
+
+
+# ---------------------------------------------------------------------- CST with a cascade
+def test_teacher_ipcf_uses_the_finest_level_and_dde_applies():
+    from cststereo.selftrain import FilterConfig, dde_from_output, teacher_pass
+    from cststereo.selftrain.filters import ipcf
+
+    torch.manual_seed(0)
+    m = create_model("crestereo_tiny").eval()
+    left = torch.rand(1, 3, 40, 72) * 255
+    right = left.roll(-3, 3)
+    t = teacher_pass(m, left, right, FilterConfig(scales=(1.0, 0.8), iters=4))
+    with torch.no_grad():
+        out = m(left, right, iters=4)
+    finest = out.disp_iters[out.aux["finest_start"]:]
+    assert len(out.disp_iters) == 8 + 4 and len(t.iters) == len(finest) == 4
+    assert all(torch.equal(a, b) for a, b in zip(t.iters, finest))
+    assert torch.allclose(t.delta, ipcf(finest)[1]) and not torch.allclose(t.delta, ipcf(out.disp_iters)[1])
+    assert torch.equal(t.disp, out.disp) and set(t.preds_by_scale) == {1.0, 0.8}
+    conf = dde_from_output(out)
+    assert conf.shape == (1, 1, 40, 72) and float(conf.min()) >= 0 and float(conf.max()) <= 1
+
+
+def test_cli_selftrain_of_crestereo_tiny(tmp_path, capsys):
+    from cststereo.cli import main
+    from cststereo.models import read_checkpoint_metadata, save_checkpoint
+
+    torch.manual_seed(0)
+    init = tmp_path / "init.safetensors"
+    save_checkpoint(init, create_model("crestereo_tiny"), step=0)
+    out = tmp_path / "run"
+    rc = main(["selftrain", "--init", str(init), "--unlabelled", "synthetic", "--data", "preset=target_blur",
+               "--data", "n=2", "--data", "size=[44,72]", "--out", str(out), "--no-progress",
+               "--set", "steps=2", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=2",
+               "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=2", "--set", "log_every=1"])
+    assert rc == 0, capsys.readouterr().err
+    assert "selftrain step 2/2" in capsys.readouterr().err
+    meta = read_checkpoint_metadata(out / "student.safetensors")
+    assert meta["model"] == "crestereo_tiny" and meta["step"] == 2
+    rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert any("loss" in r and math.isfinite(r["loss"]) for r in rows)
