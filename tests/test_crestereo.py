@@ -249,3 +249,46 @@ def test_cli_selftrain_of_crestereo_tiny(tmp_path, capsys):
     assert meta["model"] == "crestereo_tiny" and meta["step"] == 2
     rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
     assert any("loss" in r and math.isfinite(r["loss"]) for r in rows)
+
+
+# ---------------------------------------------------------------------- training recipe
+def test_authors_learning_rate_rule_and_presets():
+    from cststereo.engine.supervised import get_preset
+    from cststereo.engine.trainer import crestereo_lr_factor, make_optimizer
+
+    # megvii train.py with 600 epochs: epoch 1 at 0.05 + 0.95/12, constant 13..360, 0.05 at 600
+    assert crestereo_lr_factor(1, 600) == pytest.approx(0.05 + 0.95 / 12)
+    assert crestereo_lr_factor(12, 600) == pytest.approx(1.0) and crestereo_lr_factor(360, 600) == 1.0
+    assert crestereo_lr_factor(480, 600) == pytest.approx(1 - 0.95 * 120 / 240)
+    assert crestereo_lr_factor(600, 600) == pytest.approx(0.05) and crestereo_lr_factor(2, 0.4) == 0.05
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt, sched = make_optimizer([p], lr=4e-4, weight_decay=0.0, total_steps=3000, optimizer="adam",
+                                schedule="crestereo", epoch_steps=5)
+    assert type(opt) is torch.optim.Adam and opt.param_groups[0]["lr"] == pytest.approx(4e-4 * (0.05 + 0.95 / 12))
+    for _ in range(5):
+        opt.step()
+        sched.step()
+    assert opt.param_groups[0]["lr"] == pytest.approx(4e-4 * (0.05 + 0.95 * 2 / 12))  # step 5: epoch 2
+    with pytest.raises(ConfigError, match="schedule"):
+        make_optimizer([p], lr=1e-3, weight_decay=0.0, total_steps=10, schedule="cosine")
+    for name, model in (("crestereo", "crestereo"), ("crestereo-tiny-synth", "crestereo_tiny")):
+        cfg = get_preset(name)
+        assert (cfg.model, cfg.lr, cfg.gamma, cfg.adjust_gamma, cfg.max_disp, cfg.optimizer, cfg.schedule,
+                cfg.grad_clip, cfg.weight_decay) == (model, 4e-4, 0.8, False, 256.0, "adam", "crestereo", 0.0, 0.0)
+    assert get_preset("crestereo").augment.crop == (384, 512) and get_preset("crestereo").steps == 300_000
+
+
+def test_tiny_synth_preset_trains_two_steps(tmp_path):
+    from cststereo.engine.supervised import get_preset, train
+    from cststereo.models import read_checkpoint_metadata
+
+    cfg = get_preset("crestereo-tiny-synth", {"steps": 2, "batch_size": 1, "num_workers": 0, "save_every": 2,
+                                              "val_every": 0, "log_every": 1, "augment.crop": [48, 96],
+                                              "datasets": [{"name": "synthetic", "kwargs": {
+                                                  "preset": "source", "n": 4, "size": [64, 112]}}]})
+    last = train(cfg, tmp_path / "run", progress=False, tensorboard=False)
+    meta = read_checkpoint_metadata(last)
+    assert meta["model"] == "crestereo_tiny" and meta["step"] == 2
+    rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    lrs = [r["lr"] for r in rows if "lr" in r]  # lr of the next step: 2 steps are < 1 "epoch" of 5
+    assert lrs == pytest.approx([4e-4 * 0.05] * 2) and all(math.isfinite(r["loss"]) for r in rows if "loss" in r)

@@ -52,7 +52,11 @@ class TrainConfig:
     grad_clip: float = 1.0
     train_iters: int | None = None
     gamma: float = 0.9
+    adjust_gamma: bool = True  # RAFT-Stereo's gamma' = gamma^(15/(n-1)); False: gamma^(n-1-i) as given
     max_disp: float = 700.0
+    optimizer: Literal["adamw", "adam"] = "adamw"
+    schedule: Literal["onecycle", "crestereo"] = "onecycle"
+    epoch_steps: int = 500  # schedule=crestereo: steps per "epoch" of the authors' per-epoch rule
     augment: AugmentConfig = AugmentConfig()
     seed: int = 0
     save_every: int = 1000
@@ -98,6 +102,36 @@ PRESETS: dict[str, TrainConfig] = {
         batch_size=4, steps=3500, lr=2e-4, weight_decay=1e-5, pct_start=0.05, train_iters=8,
         augment=AugmentConfig(crop=(112, 224), min_log2_scale=-0.2, max_log2_scale=0.2,
                               stretch_prob=0.5, max_stretch=0.1),
+        save_every=250, log_every=10, num_workers=1, ema_decay=0.998,
+    ),
+    # The CREStereo authors' recipe (megvii train.py, cfgs/train.yaml): Adam 4e-4, warm-up over 2 %,
+    # constant to 60 %, linear decay to 5 % (epochs of 500 steps), no clipping, loss weight 0.8
+    # over every prediction of the cascade, max_disp 256, crop 384x512, 8 GPUs x 2, 300k steps.
+    # Their data (the CREStereo synthetic set) has no reader here: SceneFlow stands in.
+    "crestereo": TrainConfig(
+        model="crestereo",
+        datasets=(
+            DatasetSpec("sceneflow", {"root": "datasets", "render_pass": "clean"}, 1.0),
+            DatasetSpec("sceneflow", {"root": "datasets", "render_pass": "final"}, 1.0),
+        ),
+        batch_size=16, steps=300_000, lr=4e-4, weight_decay=0.0, grad_clip=0.0, train_iters=10,
+        gamma=0.8, adjust_gamma=False, max_disp=256.0, optimizer="adam", schedule="crestereo", epoch_steps=500,
+        augment=AugmentConfig(crop=(384, 512), min_log2_scale=-0.737, max_log2_scale=0.0, stretch_prob=0.0,
+                              brightness=0.2, contrast=0.2, saturation=(1.0, 1.0), hue=0.0,
+                              asymmetric_prob=1.0, eraser_prob=0.5),
+    ),
+    # crestereo_tiny on the synthetic 'source' domain on CPU, the authors' optimiser and schedule
+    # (600 "epochs" of 5 steps), loss and augmentation at the tiny-synth size.
+    "crestereo-tiny-synth": TrainConfig(
+        model="crestereo_tiny",
+        datasets=(DatasetSpec("synthetic", {"preset": "source", "n": 1_000_000, "size": [128, 256]}, 1.0),),
+        val_dataset=DatasetSpec("synthetic", {"preset": "source", "n": 32, "size": [128, 256], "seed": 999}),
+        val_every=250,
+        batch_size=4, steps=3000, lr=4e-4, weight_decay=0.0, grad_clip=0.0, train_iters=4,
+        gamma=0.8, adjust_gamma=False, max_disp=256.0, optimizer="adam", schedule="crestereo", epoch_steps=5,
+        augment=AugmentConfig(crop=(96, 192), min_log2_scale=-0.737, max_log2_scale=0.0, stretch_prob=0.0,
+                              brightness=0.2, contrast=0.2, saturation=(1.0, 1.0), hue=0.0,
+                              asymmetric_prob=1.0, eraser_prob=0.5),
         save_every=250, log_every=10, num_workers=1, ema_decay=0.998,
     ),
 }
@@ -153,7 +187,8 @@ def supervised_step_fn(model, loader_iter, cfg: TrainConfig, device: torch.devic
         with autocast:
             out = model(left, right, iters=iters)
         iters_fp32 = [d.float() for d in out.disp_iters]
-        loss, metrics = sequence_loss(iters_fp32, disp, valid, gamma=cfg.gamma, max_disp=cfg.max_disp)
+        loss, metrics = sequence_loss(iters_fp32, disp, valid, gamma=cfg.gamma, max_disp=cfg.max_disp,
+                                      adjust_gamma=cfg.adjust_gamma)
         return loss, metrics
 
     return step_fn
@@ -180,6 +215,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, progre
                           transform=build_transform(cfg.augment), seed=cfg.seed, total_steps=cfg.steps)
     model = build_model(cfg, device)
     opt, sched = make_optimizer(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
+                                optimizer=cfg.optimizer, schedule=cfg.schedule, epoch_steps=cfg.epoch_steps,
                                 total_steps=cfg.steps, pct_start=cfg.pct_start)
     state_path = prepare_run_dir(out, to_dict(cfg), resume)
     start = 0

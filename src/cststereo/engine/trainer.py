@@ -21,13 +21,45 @@ StepFn = Callable[[int], "tuple[torch.Tensor, dict[str, float]]"]
 
 
 def make_optimizer(params, *, lr: float, weight_decay: float, total_steps: int,
-                   pct_start: float = 0.01, eps: float = 1e-8):
-    """AdamW + linear one-cycle schedule (the RAFT-Stereo recipe; it schedules over steps + 100)."""
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, eps=eps)
+                   pct_start: float = 0.01, eps: float = 1e-8, optimizer: str = "adamw",
+                   schedule: str = "onecycle", epoch_steps: int = 500):
+    """Optimiser and per-step schedule.
+
+    Default: AdamW + linear one-cycle (the RAFT-Stereo recipe; it schedules over steps + 100).
+    ``optimizer="adam"`` takes Adam (weight_decay as its L2 term); ``schedule="crestereo"`` the
+    CREStereo authors' per-epoch rule (:func:`crestereo_lr_factor`, ``epoch_steps`` steps an epoch).
+    """
+    if optimizer not in ("adamw", "adam") or schedule not in ("onecycle", "crestereo"):
+        raise ConfigError(f"optimizer must be adamw or adam and schedule onecycle or crestereo, "
+                          f"got {optimizer!r} / {schedule!r}")
+    cls = torch.optim.AdamW if optimizer == "adamw" else torch.optim.Adam
+    opt = cls(params, lr=lr, weight_decay=weight_decay, eps=eps)
+    if schedule == "crestereo":
+        if epoch_steps < 1:
+            raise ConfigError(f"epoch_steps must be >= 1, got {epoch_steps}")
+        n_epochs = total_steps / epoch_steps
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda step: crestereo_lr_factor(step // epoch_steps + 1, n_epochs))
+        return opt, sched
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt, max_lr=lr, total_steps=total_steps + 100, pct_start=pct_start,
         cycle_momentum=False, anneal_strategy="linear")
     return opt, sched
+
+
+def crestereo_lr_factor(epoch: float, n_epochs: float, warm_up: float = 0.02, const_range: float = 0.6,
+                        min_rate: float = 0.05) -> float:
+    """lr / base lr in epoch ``epoch`` (1-based) of ``n_epochs`` (megvii CREStereo train.py):
+    linear warm-up from ``min_rate`` over the first 2 %, constant until 60 %, then linear decay
+    reaching ``min_rate`` at the last epoch. Clamped to [min_rate, 1] (the authors' line goes
+    below ``min_rate`` past the last epoch, e.g. in a last partial epoch)."""
+    if epoch <= n_epochs * warm_up:
+        rate = (1 - min_rate) / (n_epochs * warm_up) * epoch + min_rate
+    elif epoch <= n_epochs * const_range:
+        rate = 1.0
+    else:
+        rate = (min_rate - 1) / ((1 - const_range) * n_epochs) * epoch + (1 - min_rate * const_range) / (1 - const_range)
+    return min(1.0, max(min_rate, rate))
 
 
 class Trainer:
