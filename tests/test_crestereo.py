@@ -292,3 +292,32 @@ def test_tiny_synth_preset_trains_two_steps(tmp_path):
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     lrs = [r["lr"] for r in rows if "lr" in r]  # lr of the next step: 2 steps are < 1 "epoch" of 5
     assert lrs == pytest.approx([4e-4 * 0.05] * 2) and all(math.isfinite(r["loss"]) for r in rows if "loss" in r)
+
+
+def test_cli_evaluate_predict_confidence_take_a_port_style_pth(tmp_path, capsys):
+    from cststereo import io
+    from cststereo.cli import main
+    from cststereo.data.synthetic import write_dataset
+
+    torch.manual_seed(0)
+    pth = tmp_path / "tiny.pth"
+    model = create_model("crestereo_tiny").eval()
+    torch.save(model.state_dict(), pth)  # plain state dict, no prefix, as the port's file
+    write_dataset(tmp_path / "pairs", "source", n=1, size=(48, 80), seed=0, progress=False)
+    common = ["-c", str(pth), "--model", "crestereo_tiny", "--iters", "2"]
+    assert main(["evaluate", *common, "--dataset", "folder", "--root", str(tmp_path / "pairs"),
+                 "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
+    res = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert len(res["per_image"]) == 1 and math.isfinite(res["tables"]["all"]["epe"])
+    left = tmp_path / "pairs" / "left" / "000000.png"
+    assert main(["predict", *common, "--left", str(left), "--right", str(tmp_path / "pairs" / "right" / "000000.png"),
+                 "--out", str(tmp_path / "pred")]) == 0
+    l_img = torch.from_numpy(io.read_image(left, dtype="float32")).permute(2, 0, 1)[None]
+    r_img = torch.from_numpy(io.read_image(tmp_path / "pairs" / "right" / "000000.png",
+                                           dtype="float32")).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        ref = model(l_img, r_img, iters=2).disp[0, 0].clamp_min(0).numpy()  # official two-pass protocol
+    assert abs(io.read_pfm(tmp_path / "pred" / "000000.pfm") - ref).max() < 1e-4
+    assert main(["confidence", *common, "--dataset", "folder", "--root", str(tmp_path / "pairs"),
+                 "--scales", "1,0.75", "--json"]) == 0
+    assert "ause" in capsys.readouterr().out.lower()
