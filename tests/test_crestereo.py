@@ -242,7 +242,8 @@ def test_cli_selftrain_of_crestereo_tiny(tmp_path, capsys):
     rc = main(["selftrain", "--init", str(init), "--unlabelled", "synthetic", "--data", "preset=target_blur",
                "--data", "n=2", "--data", "size=[44,72]", "--out", str(out), "--no-progress",
                "--set", "steps=2", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=2",
-               "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=2", "--set", "log_every=1"])
+               "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=2", "--set", "log_every=1",
+               "--set", "select_images=1", "--set", "val_every=0"])
     assert rc == 0, capsys.readouterr().err
     assert "selftrain step 2/2" in capsys.readouterr().err
     meta = read_checkpoint_metadata(out / "student.safetensors")

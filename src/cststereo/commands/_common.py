@@ -23,7 +23,8 @@ def add_model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
                    help="checkpoint: a project .safetensors file, an authors' .pth file (then give "
                         "--model), or the name of a shipped checkpoint (e.g. raft_stereo_tiny-synth)")
     g.add_argument("--model", default=None,
-                   help="registered model configuration for checkpoints without metadata (authors' .pth)")
+                   help="registered model configuration for checkpoints without metadata (authors' .pth; "
+                        "crestereo for the CREStereo port's crestereo_eth3d.pth)")
     g.add_argument("--iters", type=int, default=None, help="update iterations (default: the model's eval count)")
 
 

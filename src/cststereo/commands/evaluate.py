@@ -7,7 +7,8 @@ Evaluate a checkpoint on any registered dataset with that benchmark's own mask a
 KITTI D1 on all and non-occluded pixels (pooled), Middlebury bad-2 on non-occluded pixels,
 ETH3D bad-1 on non-occluded pixels, SceneFlow EPE (|d| < 192). Other datasets (folder,
 synthetic, motorcycle) get EPE, D1, bad-1..4 and RMSE on the valid mask (and on nocc where known).
-Writes per-image JSON and an aggregate table with --out.
+Writes per-image JSON and an aggregate table with --out. CREStereo (the port's
+crestereo_eth3d.pth with --model crestereo) runs the official two-pass protocol (docs/crestereo.md).
 
 Examples:
   cststereo evaluate -c raft_stereo_tiny-synth --dataset motorcycle --data scale=0.5

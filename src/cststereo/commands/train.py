@@ -1,7 +1,7 @@
 """``cststereo train``: supervised training from a preset or a JSON config."""
 from __future__ import annotations
 
-HELP = "supervised training of a stereo model (presets: sceneflow, tiny-synth)"
+HELP = "supervised training of a stereo model (presets: sceneflow, tiny-synth, crestereo, ...)"
 DESCRIPTION = """\
 Supervised training with the RAFT-Stereo recipe: sequence loss (gamma 0.9), AdamW + one-cycle,
 joint augmentation (rescale, crop, colour jitter, right-view eraser), mixtures of datasets.
@@ -10,6 +10,9 @@ Presets:
   tiny-synth   raft_stereo_tiny on the synthetic 'source' domain, on CPU (the shipped model)
   tiny-wide    fine-tunes tiny-synth on the wide real-like 'source_wide' domain (raft_stereo_tiny-wide)
   sceneflow    raft_stereo on SceneFlow clean+final passes (the authors' recipe, needs a GPU)
+  crestereo    crestereo with the CREStereo authors' recipe (Adam 4e-4, their warm-up/decay, loss
+               weight 0.8, max_disp 256, crop 384x512) on SceneFlow (their data has no reader here)
+  crestereo-tiny-synth   crestereo_tiny on the synthetic 'source' domain, on CPU, the same recipe
 
 The run directory gets config.json, log.jsonl (and TensorBoard logs when installed),
 last.safetensors (self-describing checkpoint) and trainer_state.pt; --resume continues exactly.

@@ -41,6 +41,15 @@ def unpad(x: torch.Tensor, pad: tuple[int, int, int, int]) -> torch.Tensor:
     return x[..., top:h - bottom, left:w - right]
 
 
+def check_disp_init(disp_init: Any, b: int, h: int, w: int) -> torch.Tensor:
+    """``disp_init`` as float32 if it is a B,1,h,w tensor (low-res grid of the padded input), else InputError."""
+    if not isinstance(disp_init, torch.Tensor) or tuple(disp_init.shape) != (b, 1, h, w):
+        got = tuple(disp_init.shape) if isinstance(disp_init, torch.Tensor) else type(disp_init).__name__
+        raise InputError(f"disp_init: expected low-res disparity of shape {(b, 1, h, w)} "
+                         f"(padded input / factor), got {got}")
+    return disp_init.float()
+
+
 class StereoModel(nn.Module):
     """Base class: a stereo network with the package's calling convention.
 

@@ -22,6 +22,7 @@ Inference protocols (``protocol``, eval mode only; training always runs the sing
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Sequence
 
@@ -30,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cststereo.errors import ConfigError, InputError
-from cststereo.models.base import StereoModel
+from cststereo.models.base import StereoModel, check_disp_init
 from cststereo.models.blocks import InstanceNorm2d, ResidualBlock, init_encoder_weights
 from cststereo.models.raft_stereo import convex_upsample
 from cststereo.models.registry import check_overrides, register_model
@@ -413,7 +414,7 @@ class CREStereo(StereoModel):
                              f"set divisor={need}")
         flow_init = None
         if disp_init is not None:
-            init = self._check_init(disp_init, left.shape[0], h // 4, w // 4)
+            init = check_disp_init(disp_init, left.shape[0], h // 4, w // 4)
             flow_init = torch.cat([-init, torch.zeros_like(init)], dim=1)
         aux: dict[str, Any] = {"protocol": protocol}
         first: list[torch.Tensor] = []
@@ -430,15 +431,6 @@ class CREStereo(StereoModel):
                    disp_lowres_iters=[-f[:, :1] for f in out["lowres"]], factor=self.factor,
                    fmap1=out["fmap1"], fmap2=out["fmap2"], corr_scale=1.0 / out["fmap1"].shape[1])
         return disp_iters, aux
-
-    @staticmethod
-    def _check_init(disp_init: torch.Tensor, b: int, h: int, w: int) -> torch.Tensor:
-        if not isinstance(disp_init, torch.Tensor) or tuple(disp_init.shape) != (b, 1, h, w):
-            got = tuple(disp_init.shape) if isinstance(disp_init, torch.Tensor) else type(disp_init).__name__
-            raise InputError(f"disp_init: expected 1/4-resolution disparity of shape {(b, 1, h, w)} "
-                             f"(padded input / 4), got {got}")
-        return disp_init.float()
-
 
 def _validate(c: dict[str, Any]) -> None:
     """Raise ConfigError for option values the architecture cannot build."""
@@ -470,16 +462,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _builder(preset: dict[str, Any], doc: str):
-    def build(**overrides: Any) -> CREStereo:
-        check_overrides(CREStereo, overrides)
-        return CREStereo(**{**preset, **overrides})
-
-    build.__doc__ = doc
-    return build
+def _build(preset: dict[str, Any], **overrides: Any) -> CREStereo:
+    check_overrides(CREStereo, overrides)
+    return CREStereo(**{**preset, **overrides})
 
 
 register_model("crestereo", doc="CREStereo, the PyTorch port's architecture (loads its crestereo_eth3d.pth)")(
-    _builder(PRESETS["crestereo"], "CREStereo"))
+    functools.partial(_build, PRESETS["crestereo"]))
 register_model("crestereo_tiny", doc="slim CREStereo for 2 CPU cores (feature width 96)")(
-    _builder(PRESETS["crestereo_tiny"], "slim CREStereo"))
+    functools.partial(_build, PRESETS["crestereo_tiny"]))

@@ -17,8 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cststereo.errors import ConfigError, InputError
-from cststereo.models.base import StereoModel
+from cststereo.errors import ConfigError
+from cststereo.models.base import StereoModel, check_disp_init
 from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock
 from cststereo.models.corr import CORR_IMPLEMENTATIONS
 from cststereo.models.registry import check_overrides, register_model
@@ -163,11 +163,7 @@ class RAFTStereo(StereoModel):
 
     @staticmethod
     def _check_init(disp_init: torch.Tensor, b: int, h: int, w: int) -> torch.Tensor:
-        if not isinstance(disp_init, torch.Tensor) or tuple(disp_init.shape) != (b, 1, h, w):
-            got = tuple(disp_init.shape) if isinstance(disp_init, torch.Tensor) else type(disp_init).__name__
-            raise InputError(f"disp_init: expected low-res disparity of shape {(b, 1, h, w)} "
-                             f"(padded input / factor), got {got}")
-        return disp_init.float()
+        return check_disp_init(disp_init, b, h, w)
 
 
 def _validate(c: dict[str, Any]) -> None:
