@@ -131,7 +131,8 @@ def tiny_train(reps: int, batch: int, size: tuple[int, int]) -> dict:
     return {"batch": batch, "size": list(size), "train_iters": {n: m.train_iters for n, m in models.items()},
             "predictions": {n: m.num_predictions(m.train_iters) for n, m in models.items()},
             "params": {n: m.num_parameters() for n, m in models.items()},
-            "median_s": med, "ratio_crestereo_tiny_over_raft_stereo_tiny": med["crestereo_tiny"] / med["raft_stereo_tiny"]}
+            "median_s": med,
+            "ratio_crestereo_tiny_over_raft_stereo_tiny": med["crestereo_tiny"] / med["raft_stereo_tiny"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -164,8 +165,8 @@ def main(argv: list[str] | None = None) -> int:
             ("ours", lambda: our_step(ours, phase, opts.protocol, left, right, target, opts.iters))])
         med = {k: statistics.median(v) for k, v in times.items()}
         result["phases"][phase] = {"median_s": med, "ratio_ours_over_theirs": med["ours"] / med["theirs"]}
-        print(f"{phase}: theirs {med['theirs']:.3f} s, ours {med['ours']:.3f} s, ratio {med['ours'] / med['theirs']:.3f}",
-              flush=True)
+        print(f"{phase}: theirs {med['theirs']:.3f} s, ours {med['ours']:.3f} s, "
+              f"ratio {med['ours'] / med['theirs']:.3f}", flush=True)
     print(json.dumps(result, indent=1))
     return 0
 

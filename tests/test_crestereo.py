@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
-from cststereo.errors import ConfigError, InputError
+from cststereo.errors import ConfigError
 from cststereo.models import create_model, load_checkpoint
 from cststereo.models import crestereo as cre
 from cststereo.models.checkpoint import seeded_state_dict

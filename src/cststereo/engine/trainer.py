@@ -58,7 +58,8 @@ def crestereo_lr_factor(epoch: float, n_epochs: float, warm_up: float = 0.02, co
     elif epoch <= n_epochs * const_range:
         rate = 1.0
     else:
-        rate = (min_rate - 1) / ((1 - const_range) * n_epochs) * epoch + (1 - min_rate * const_range) / (1 - const_range)
+        rate = ((min_rate - 1) / ((1 - const_range) * n_epochs) * epoch
+                + (1 - min_rate * const_range) / (1 - const_range))
     return min(1.0, max(min_rate, rate))
 
 

@@ -432,6 +432,7 @@ class CREStereo(StereoModel):
                    fmap1=out["fmap1"], fmap2=out["fmap2"], corr_scale=1.0 / out["fmap1"].shape[1])
         return disp_iters, aux
 
+
 def _validate(c: dict[str, Any]) -> None:
     """Raise ConfigError for option values the architecture cannot build."""
     if c["protocol"] not in PROTOCOLS:
