@@ -10,7 +10,7 @@ from cststereo.cli import main
 from cststereo.data.synthetic import SyntheticStereo
 from cststereo.engine.export import ExportedModel, InferenceGraph, export_graph, read_metadata
 from cststereo.errors import ConfigError, InputError
-from cststereo.models import create_model, list_models, load_checkpoint
+from cststereo.models import CREStereo, RAFTStereo, create_model, list_models, load_checkpoint
 from cststereo.selftrain.teacher import FilterConfig, teacher_pass
 
 H, W, ITERS = 90, 150, 4  # not multiples of the divisor (32): the padding is inside the graph
@@ -103,23 +103,46 @@ def test_metadata_and_runner(exported, pairs, reference):
 
 
 # narrow widths keep it quick; each preset keeps its structure (GRU levels, slow-fast, shared
-# backbone, norms, resolution), which is what the traced graph depends on
-NARROW = dict(hidden_dims=(16, 16, 16), encoder_widths=(8, 8, 16, 16), feature_dim=16)
+# backbone, norms, resolution; CREStereo's cascade and attention), which the traced graph depends on
+NARROW = {RAFTStereo: dict(hidden_dims=(16, 16, 16), encoder_widths=(8, 8, 16, 16), feature_dim=16),
+          CREStereo: dict(feature_dim=32, encoder_widths=(8, 8, 16), nhead=2, motion_dims=(16, 16, 8, 8, 16),
+                          head_dim=16)}
 
 
-@pytest.mark.parametrize("name", [n for n in list_models() if n != "raft_stereo_tiny"])
-def test_every_registered_family_exports(name, tmp_path):
-    """Random weights of each other registered model, small input, 2 iterations, no confidence."""
+def _narrow(name):
+    with torch.device("meta"):
+        cls = type(create_model(name))
     torch.manual_seed(0)
-    model = create_model(name, **NARROW).eval()
-    graph = InferenceGraph(model, 64, 96, iters=2)
+    return create_model(name, **NARROW.get(cls, {})).eval()
+
+
+def _distinct_presets() -> list[str]:
+    """Registered names whose narrowed architecture differs (crestereo and crestereo_tiny narrow alike)."""
+    seen, names = set(), []
+    for name in list_models():
+        with torch.device("meta"):
+            model = _narrow(name)
+        key = (type(model).__name__, json.dumps({k: v for k, v in model.config.items() if "iters" not in k}))
+        if name != "raft_stereo_tiny" and key not in seen:
+            seen.add(key)
+            names.append(name)
+    return names
+
+
+@pytest.mark.parametrize("name", _distinct_presets())
+def test_every_registered_family_exports(name, tmp_path):
+    """Random weights of each other registered architecture, batch 2, 2 iterations, with w_ic."""
+    model = _narrow(name)
+    graph = InferenceGraph(model, 64, 96, iters=2, confidence=True)
     export_graph(graph, tmp_path / "m.onnx", "onnx")
-    left, right = graph.example_inputs(batch=1, seed=3)
+    left, right = graph.example_inputs(batch=2, seed=3)
     with torch.no_grad():
         ref = model(left, right, iters=2).disp.numpy()
+    t = teacher_pass(model, left, right, FilterConfig(scales=(1.0,), filter="ipcf", iters=2))
     got = ExportedModel(tmp_path / "m.onnx", threads=1)(left, right)
-    assert list(got) == ["disp"]
+    assert list(got) == ["disp", "w_ic"]
     assert np.abs(got["disp"] - ref).max() < 1e-3 * max(1.0, np.abs(ref).max())
+    assert np.abs(got["w_ic"] - t.w_ic.numpy()).max() < 1e-3  # cascades: the finest level's iterations
     assert not model.training  # the exporter's mode switching does not leak into the model
 
 

@@ -114,12 +114,14 @@ class InferenceGraph(nn.Module):
         return OUTPUT_NAMES if self.confidence else OUTPUT_NAMES[:1]
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        disp_iters, _ = self.model.forward_padded(pad_images(left, self.pad), pad_images(right, self.pad),
-                                                  iters=self.iters, disp_init=None)
+        disp_iters, aux = self.model.forward_padded(pad_images(left, self.pad), pad_images(right, self.pad),
+                                                    iters=self.iters, disp_init=None)
         disp = unpad(disp_iters[-1], self.pad).float()
         if not self.confidence:
             return (disp,)
-        return disp, self._w_ic([unpad(d, self.pad).float() for d in disp_iters], disp)
+        # a cascaded model's IPCF reads its finest level only (aux["finest_start"], as teacher_pass)
+        finest = [unpad(d, self.pad).float() for d in disp_iters[int(aux.get("finest_start", 0)):]]
+        return disp, self._w_ic(finest, disp)
 
     def _w_ic(self, iters: list[torch.Tensor], disp: torch.Tensor) -> torch.Tensor:
         """w_ic as ``teacher_pass`` computes it from the scale-1 pass (same functions, same config)."""

@@ -136,6 +136,8 @@ def position_encoding(d_model: int, h: int, w: int, device=None) -> torch.Tensor
     div_term = exp(arange(0, C/2, 2) * ((-ln 1e4 / C) // 2)) (= exp(-k) for C > 9); positions
     start at 1; channels interleave sin x, cos x, sin y, cos y.
     """
+    # Python ints: a traced size here would make the exported ONNX graph floor-divide by truncation
+    d_model, h, w = int(d_model), int(h), int(w)
     step = (-math.log(10000.0) / d_model) // 2
     div = torch.exp(torch.arange(0, d_model // 2, 2, dtype=torch.float32) * step).view(-1, 1, 1)
     ys = torch.arange(1, h + 1, dtype=torch.float32).view(1, h, 1).expand(1, h, w)
