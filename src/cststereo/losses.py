@@ -25,6 +25,13 @@ def iteration_weights(n: int, gamma: float = 0.9, adjust_gamma: bool = True) -> 
     return [g ** (n - 1 - i) for i in range(n)]
 
 
+def _normaliser(local: torch.Tensor, floor: float, dist) -> torch.Tensor:
+    """The denominator of a mean over the batch: ``max(local, floor)`` in one process; under
+    DistributedDataParallel the global one divided by the number of ranks, so that the average of
+    the ranks' gradients is the gradient of the global-batch mean."""
+    return local.clamp(min=floor) if dist is None else dist.global_normaliser(local, floor)
+
+
 def _check_iters(disp_iters: Sequence[torch.Tensor], ref: torch.Tensor, ref_name: str) -> None:
     if not isinstance(disp_iters, (list, tuple)) or not disp_iters:
         raise InputError("disp_iters: expected a non-empty list of B,1,H,W predictions")
@@ -34,21 +41,23 @@ def _check_iters(disp_iters: Sequence[torch.Tensor], ref: torch.Tensor, ref_name
 
 
 def sequence_loss(disp_iters: Sequence[torch.Tensor], gt: torch.Tensor, valid: torch.Tensor,
-                  gamma: float = 0.9, max_disp: float = 700.0, adjust_gamma: bool = True
-                  ) -> tuple[torch.Tensor, dict[str, float]]:
+                  gamma: float = 0.9, max_disp: float = 700.0, adjust_gamma: bool = True,
+                  dist=None) -> tuple[torch.Tensor, dict[str, float]]:
     """Supervised L1 sequence loss (RAFT-Stereo).
 
     disp_iters: list of B,1,H,W px predictions; gt: B,1,H,W px; valid: B,1,H,W (bool or >= 0.5).
     Pixels count where valid, gt finite and |gt| < max_disp; each iteration's L1 is the mean
     over those pixels of the whole batch (0 when there are none).
     Metrics (final prediction, valid pixels): loss, epe, bad1/bad3/bad5 (fraction with error > x px).
+    ``dist`` (:class:`cststereo.engine.distributed.Dist`): the batch is this rank's share and the
+    pixel count is that of the global batch (see :func:`_normaliser`).
     """
     _check_iters(disp_iters, gt, "gt")
     check_shape("valid", valid, tuple(gt.shape))
     gt32 = gt.float()
     mask = (valid >= 0.5) & torch.isfinite(gt32) & (gt32.abs() < max_disp)  # B,1,H,W
     gt32 = torch.where(mask, gt32, torch.zeros_like(gt32))
-    count = mask.sum().clamp(min=1)
+    count = _normaliser(mask.sum(), 1, dist)
     weights = iteration_weights(len(disp_iters), gamma, adjust_gamma)
     loss = sum(w * ((d.float() - gt32).abs() * mask).sum() / count
                for w, d in zip(weights, disp_iters))
@@ -62,7 +71,7 @@ def sequence_loss(disp_iters: Sequence[torch.Tensor], gt: torch.Tensor, valid: t
 
 def selftrain_loss(disp_iters: Sequence[torch.Tensor], pseudo: torch.Tensor, weight: torch.Tensor,
                    inside_mask: torch.Tensor | None = None, gamma: float = 0.9,
-                   normalize: str = "pixels", adjust_gamma: bool = True
+                   normalize: str = "pixels", adjust_gamma: bool = True, dist=None
                    ) -> tuple[torch.Tensor, dict[str, float]]:
     """Consistency-weighted self-training loss (method.md 4, paper Eq. 6).
 
@@ -72,6 +81,7 @@ def selftrain_loss(disp_iters: Sequence[torch.Tensor], pseudo: torch.Tensor, wei
     Per iteration: ``sum(w * |P_i - P^O| * m) / max(sum(m), 1)`` (``normalize="pixels"``) or
     ``/ max(sum(w * m), 1e-6)`` (``"weights"``), then gamma-weighted over iterations.
     Metrics: loss, mean_weight (over m), frac_weight_gt_0.5, l1 (unweighted, final, over m).
+    ``dist``: as in :func:`sequence_loss` (the denominator is that of the global batch).
     """
     _check_iters(disp_iters, pseudo, "pseudo")
     check_shape("weight", weight, tuple(pseudo.shape))
@@ -85,7 +95,7 @@ def selftrain_loss(disp_iters: Sequence[torch.Tensor], pseudo: torch.Tensor, wei
         check_shape("inside_mask", inside_mask, tuple(pseudo.shape))
         m = inside_mask.detach().float()
     wm = w * m
-    denom = m.sum().clamp(min=1.0) if normalize == "pixels" else wm.sum().clamp(min=1e-6)
+    denom = _normaliser(m.sum(), 1.0, dist) if normalize == "pixels" else _normaliser(wm.sum(), 1e-6, dist)
     weights = iteration_weights(len(disp_iters), gamma, adjust_gamma)
     loss = sum(g * (wm * (d.float() - target).abs()).sum() / denom
                for g, d in zip(weights, disp_iters))

@@ -128,7 +128,8 @@ def check_run_out(out: str, *, resume: bool, overwrite: bool, command: str) -> b
     """
     from pathlib import Path
 
-    from cststereo.engine.trainer import clear_run_dir, holds_run, saved_step
+    from cststereo.engine.distributed import is_main_process
+    from cststereo.engine.trainer import clear_run_dir, has_state, holds_run, saved_step
 
     path = Path(out)
     if path.exists() and not path.is_dir():
@@ -136,9 +137,11 @@ def check_run_out(out: str, *, resume: bool, overwrite: bool, command: str) -> b
     if resume and overwrite:
         raise ConfigError("give --resume (continue the run) or --overwrite (start afresh), not both")
     if resume:
-        if not (path / "trainer_state.pt").exists():
+        if not has_state(path):
             raise ConfigError(f"--resume: {out} holds no saved step (no trainer_state.pt); "
                               f"start the run without --resume" + (" --overwrite" if holds_run(path) else ""))
+        return False
+    if not is_main_process():  # under torchrun rank 0 checks and prepares --out for every rank
         return False
     if holds_run(path):
         if not overwrite:
@@ -166,6 +169,7 @@ def guard_run(fn, args, *, command: str, created: bool, total_steps: int):
     import sys
     from pathlib import Path
 
+    from cststereo.engine.distributed import is_main_process
     from cststereo.engine.trainer import clear_run_dir
 
     out = Path(args.out)
@@ -179,7 +183,7 @@ def guard_run(fn, args, *, command: str, created: bool, total_steps: int):
             return None
 
     def cleanup():
-        if saved() is None and not getattr(args, "resume", False):
+        if saved() is None and not getattr(args, "resume", False) and is_main_process():
             clear_run_dir(out)
             if created and out.is_dir() and not any(out.iterdir()):
                 out.rmdir()

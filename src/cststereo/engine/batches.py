@@ -37,7 +37,12 @@ def step_generator(seed: int, step: int, salt: int = 0) -> torch.Generator:
 
 
 class StepBatches(torch.utils.data.Dataset):
-    """``batches[step]`` -> a collated batch dict for that optimiser step."""
+    """``batches[step]`` -> a collated batch dict for that optimiser step.
+
+    ``share`` (a range of batch positions, :meth:`cststereo.engine.distributed.Dist.share`)
+    makes it this rank's part of the global batch: the same samples, drawn with the same
+    per-position generators, as positions ``share`` of the single-process batch.
+    """
 
     def __init__(self, datasets: Sequence, weights: Sequence[float], *, batch_size: int,
                  transform: Callable[[StereoSample, torch.Generator], StereoSample] | None,
@@ -55,6 +60,7 @@ class StepBatches(torch.utils.data.Dataset):
         self.transform = transform
         self.seed = int(seed)
         self.total_steps = int(total_steps)
+        self.share: range | None = None
 
     def __len__(self) -> int:
         return self.total_steps
@@ -70,7 +76,10 @@ class StepBatches(torch.utils.data.Dataset):
 
     def __getitem__(self, step: int) -> dict[str, Any]:
         samples = []
-        for b, (d, i) in enumerate(self.indices(step)):
+        positions = range(self.batch_size) if self.share is None else self.share
+        picks = self.indices(step)
+        for b in positions:
+            d, i = picks[b]
             s = self.datasets[d][i]
             if self.transform is not None:
                 s = self.transform(s, step_generator(self.seed, step, salt=b + 1))

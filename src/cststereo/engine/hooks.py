@@ -1,7 +1,9 @@
 """Hooks extend the training loop: logging, checkpoints, evaluation, progress bar.
 
-A hook may define ``on_start(trainer)``, ``after_step(trainer, step, logs)`` and
-``on_end(trainer)``. ``step`` counts completed optimiser steps (1-based after the first).
+A hook may define ``on_start(trainer)``, ``after_step(trainer, step, logs)``,
+``on_skip(trainer, step, loss, grad_norm)`` (a step skipped for a non-finite loss or gradient,
+before its ``after_step``) and ``on_end(trainer)``. ``step`` counts completed optimiser steps
+(1-based after the first).
 """
 from __future__ import annotations
 
@@ -19,12 +21,28 @@ class Hook:
     def after_step(self, trainer, step: int, logs: dict[str, float]) -> None:  # pragma: no cover
         pass
 
+    def on_skip(self, trainer, step: int, loss: float, grad_norm: float) -> None:  # pragma: no cover
+        pass
+
     def on_end(self, trainer) -> None:  # pragma: no cover
         pass
 
 
+def _skip_text(trainer, step: int, loss: float, grad_norm: float) -> str:
+    what = "loss" if not math.isfinite(loss) else "gradient norm"
+    value = loss if not math.isfinite(loss) else grad_norm
+    return (f"step {step}: non-finite {what} ({value}): optimiser step and EMA update skipped "
+            f"({trainer.nonfinite_in_a_row} in a row of at most {trainer.max_nonfinite_in_a_row}, "
+            f"{trainer.nonfinite_total} in all)")
+
+
 class JSONLLogger(Hook):
-    """Appends one JSON object per logged step to ``path`` (and to TensorBoard when installed)."""
+    """Appends one JSON object per logged step to ``path`` (and to TensorBoard when installed).
+
+    Values are averaged over the ``every`` steps of a row, except ``*_total`` counters (the last
+    value); non-finite values are written as null. A skipped step also gets its own row at once
+    (``nonfinite_skip``: 1, with the running counts).
+    """
 
     def __init__(self, path: str | os.PathLike, every: int = 1, tensorboard: bool = True):
         self.path = Path(path)
@@ -48,10 +66,17 @@ class JSONLLogger(Hook):
             self._acc.setdefault(k, []).append(float(v))
         if step % self.every and step != trainer.total_steps:
             return
+        self._flush(step)
+
+    def _flush(self, step: int) -> None:
         row: dict[str, Any] = {"step": step}
-        row.update({k: sum(v) / len(v) for k, v in self._acc.items()})
+        row.update({k: v[-1] if k.endswith("_total") else sum(v) / len(v) for k, v in self._acc.items()})
         self._acc.clear()
         self.write(row)
+
+    def on_skip(self, trainer, step: int, loss: float, grad_norm: float) -> None:
+        self.write({"step": step, "nonfinite_skip": 1, "loss": loss, "grad_norm": grad_norm,
+                    "nonfinite_in_a_row": trainer.nonfinite_in_a_row, "nonfinite_total": trainer.nonfinite_total})
 
     def write(self, row: dict[str, Any]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -64,6 +89,8 @@ class JSONLLogger(Hook):
                     self._tb.add_scalar(k, v, row["step"])
 
     def on_end(self, trainer) -> None:
+        if self._acc:  # a run stopped between two rows: its last steps
+            self._flush(trainer.step)
         if self._tb is not None:
             self._tb.close()
 
@@ -135,6 +162,10 @@ class ProgressBar(Hook):
             parts.append(f"{per:.2f} s/step, {_duration(left)} left" if step < total else f"{per:.2f} s/step")
         print(", ".join(parts), file=self._out(), flush=True)
 
+    def on_skip(self, trainer, step: int, loss: float, grad_norm: float) -> None:
+        if self.enabled:
+            print(f"{self.desc}: warning: {_skip_text(trainer, step, loss, grad_norm)}", file=self._out(), flush=True)
+
     def on_end(self, trainer) -> None:
         if self.bar is not None:
             self.bar.close()
@@ -178,10 +209,12 @@ class StopAfter(Hook):
 
 class EMAHook(Hook):
     """Moves an EMA copy (:class:`cststereo.selftrain.ema.EMATeacher`) towards the trained model
-    after each step, following the copy's own interval K (``every``; 1 = every step)."""
+    after each step, following the copy's own interval K (``every``; 1 = every step); not after
+    a skipped (non-finite) step."""
 
     def __init__(self, ema):
         self.ema = ema
 
     def after_step(self, trainer, step: int, logs: dict[str, float]) -> None:
-        self.ema.maybe_update(trainer.model, step)
+        if not logs.get("skipped"):
+            self.ema.maybe_update(trainer.model, step)

@@ -18,11 +18,11 @@ import torch
 
 from cststereo.config import replace, to_dict
 from cststereo.engine.batches import DatasetSpec, StepBatches, step_generator
+from cststereo.engine.distributed import SINGLE, Dist, init_distributed
 from cststereo.engine.hooks import EMAHook, EveryN, JSONLLogger, ProgressBar, StopAfter
-from cststereo.engine.trainer import (Trainer, atomic_torch_save, load_trainer_state, make_optimizer,
-                                      prepare_run_dir)
+from cststereo.engine.trainer import OptimConfig, Trainer, atomic_torch_save, fit_run, open_run, unwrap
 from cststereo.errors import ConfigError, InputError
-from cststereo.selftrain.augment import StrongAugConfig, strong_augment
+from cststereo.selftrain.augment import StrongAugConfig, apply_params, sample_params
 from cststereo.selftrain.ema import EMATeacher, parse_every
 from cststereo.selftrain.teacher import FilterConfig, teacher_pass
 
@@ -30,9 +30,12 @@ MAPS = ("disp", "weight", "w_rc", "w_ic", "w_soft")
 
 
 @dataclass(frozen=True)
-class SelfTrainConfig:
+class SelfTrainConfig(OptimConfig):
     """Every ablation of the paper is a field: filters.mode (none|hard|soft), filters.filter
-    (mrpcf|ipcf|both|lrc|dde), ema_every (K; "never" freezes the teacher) and ema_decay (lambda)."""
+    (mrpcf|ipcf|both|lrc|dde), ema_every (K; "never" freezes the teacher) and ema_decay (lambda).
+    lr, weight_decay, pct_start, grad_clip, max_nonfinite_in_a_row and amp (bf16 autocast of the
+    student's forward pass; the teacher always runs in float32) come from OptimConfig.
+    ``batch_size`` is the global batch of a step (split over the ranks of a distributed run)."""
 
     init: str = "raft_stereo_tiny-synth"
     model: str | None = None
@@ -52,9 +55,6 @@ class SelfTrainConfig:
     crop: tuple[int, int] = (96, 192)
     steps: int = 1000
     lr: float = 1e-4
-    weight_decay: float = 1e-5
-    pct_start: float = 0.01
-    grad_clip: float = 1.0
     train_iters: int | None = None
     gamma: float = 0.9
     filters: FilterConfig = FilterConfig()
@@ -71,6 +71,7 @@ class SelfTrainConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         parse_every(self.ema_every)
         if self.labelled_per_batch > self.batch_size:
             raise ConfigError("labelled_per_batch cannot exceed batch_size")
@@ -153,14 +154,22 @@ def _crop_box(h: int, w: int, crop: tuple[int, int], g: torch.Generator, name: s
 
 
 class SelfTrainStep:
-    """The step function: builds the batch for ``step`` and returns (loss, logs)."""
+    """The step function: builds the batch for ``step`` and returns (loss, logs).
+
+    In a distributed run (``dist``; ``student`` DDP-wrapped) it builds only this rank's share of
+    the global batch: the same crops, pseudo-labels (cached per rank for its own images) and
+    augmentation draws as those positions of the single-process batch; the loss is normalised
+    by the global batch.
+    """
 
     def __init__(self, student, teacher: EMATeacher, unlabelled: StepBatches | None,
-                 labelled: StepBatches | None, cfg: SelfTrainConfig, device: torch.device):
+                 labelled: StepBatches | None, cfg: SelfTrainConfig, device: torch.device,
+                 dist: Dist = SINGLE):
         self.student, self.teacher, self.cfg, self.device = student, teacher, cfg, device
         self.unlabelled, self.labelled = unlabelled, labelled
         self.labeller = PseudoLabeller(teacher, cfg.filters, device, cache=cfg.cache)
-        self.iters = cfg.train_iters or student.train_iters
+        self.iters = cfg.train_iters or unwrap(student).train_iters
+        self.dist = dist
 
     def _items(self, step: int):
         n_lab = self.cfg.labelled_per_batch
@@ -199,8 +208,8 @@ class SelfTrainStep:
         from cststereo.losses import selftrain_loss
 
         items = self._items(step)
-        parts = [self._one(k, d, i, pool, step_generator(self.cfg.seed, step, salt=b + 1))
-                 for b, (k, d, i, pool) in enumerate(items)]
+        share = self.dist.share(len(items)) if self.dist.enabled else range(len(items))
+        parts = [self._one(*items[b], step_generator(self.cfg.seed, step, salt=b + 1)) for b in share]
         left = torch.stack([p[0] for p in parts]).to(self.device)  # B,3,h,w
         right = torch.stack([p[1] for p in parts]).to(self.device)
         maps = [p[4] for p in parts] if self.cfg.teacher_input == "full" else self._crop_teacher(left, right)
@@ -211,12 +220,14 @@ class SelfTrainStep:
                 valid = valid.to(self.device)
                 target[b] = torch.where(valid, gt.to(self.device), target[b])
                 weight[b] = torch.where(valid, torch.ones_like(weight[b]), weight[b])
-        if self.cfg.strong_augment:
-            left, right, _ = strong_augment(left, right, step_generator(self.cfg.seed, step, salt=9973),
-                                            self.cfg.augment)
-        out = self.student(left, right, iters=self.iters)
-        loss, logs = selftrain_loss(out.disp_iters, target, weight, gamma=self.cfg.gamma,
-                                    normalize=self.cfg.normalize)
+        if self.cfg.strong_augment:  # the draws of the global batch, this rank's positions
+            params = sample_params(len(items), left.shape[-2], left.shape[-1], self.cfg.augment,
+                                   step_generator(self.cfg.seed, step, salt=9973))
+            left, right = apply_params(left, right, [params[b] for b in share])
+        with self.cfg.autocast(self.device):
+            out = self.student(left, right, iters=self.iters)
+        loss, logs = selftrain_loss([d.float() for d in out.disp_iters], target, weight, gamma=self.cfg.gamma,
+                                    normalize=self.cfg.normalize, dist=self.dist if self.dist.enabled else None)
         for key in ("w_rc", "w_ic", "w_soft"):
             if all(key in m for m in maps):
                 logs[f"mean_{key}"] = float(torch.stack([m[key] for m in maps]).mean())
@@ -235,79 +246,105 @@ def _pool(specs, cfg: SelfTrainConfig, labels: bool, batch: int, salt: int) -> S
 
 
 def selftrain(cfg: SelfTrainConfig, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
-              tensorboard: bool = True, stop_after: int | None = None) -> dict[str, Path]:
+              tensorboard: bool = True, stop_after: int | None = None,
+              dist_backend: str | None = None) -> dict[str, Path]:
     """Run CST self-training; writes student/teacher checkpoints, trainer state and logs in out_dir.
 
-    ``stop_after`` stops after that many steps of this call (the run can be resumed later).
+    ``stop_after`` stops after that many steps of this call (the run can be resumed later; a
+    damaged last trainer state falls back to the previous one). Under torchrun each rank trains
+    its share of every global batch in DistributedDataParallel (``dist_backend``: auto, nccl or
+    gloo); the EMA teacher is never wrapped and stays identical on every rank (it follows the
+    synchronised student); rank 0 alone logs, validates, selects ``best_student`` (broadcast to
+    the other ranks) and writes files.
     """
-    from cststereo.engine.supervised import validate
-    from cststereo.models import load_checkpoint, save_checkpoint
-
     if not cfg.datasets and cfg.labelled_per_batch < cfg.batch_size:
         raise ConfigError("self-training needs at least one unlabelled dataset (datasets)")
     if not cfg.init:
         raise ConfigError("self-training needs init: the checkpoint of a pretrained model")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    device = torch.device(cfg.device)
+    dist, device = init_distributed(cfg.device, dist_backend)
+    try:
+        return _selftrain(cfg, Path(out_dir), dist, device, resume, progress, tensorboard, stop_after)
+    finally:
+        dist.close()
+
+
+def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after) -> dict[str, Path]:
+    from cststereo.engine.supervised import validate
+    from cststereo.models import load_checkpoint, save_checkpoint
+
     torch.manual_seed(cfg.seed)
     student = load_checkpoint(cfg.init, model=cfg.model, device=str(device))
     n_lab = cfg.labelled_per_batch
     unl = _pool(cfg.datasets, cfg, labels=False, batch=cfg.batch_size - n_lab, salt=1)
     lab = _pool(cfg.labelled, cfg, labels=True, batch=n_lab, salt=2)
-    state_path = prepare_run_dir(out, to_dict(cfg), resume)
-    if resume:
+    state_path, state, _ = open_run(out, to_dict(cfg), resume, dist)
+    if state is not None and "model" not in state:  # a state saved before it held the weights
         student.load_state_dict(load_checkpoint(out / "student.safetensors").state_dict())
-    teacher = EMATeacher(student, decay=cfg.ema_decay, every=cfg.ema_every)
-    opt, sched = make_optimizer(student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                total_steps=cfg.steps, pct_start=cfg.pct_start)
-    step_fn = SelfTrainStep(student, teacher, unl, lab, cfg, device)
-    trainer = Trainer(student, opt, sched, step_fn, total_steps=cfg.steps, grad_clip=cfg.grad_clip,
-                      extra_state={"ema": teacher})
-    if resume:
-        trainer.load_state_dict(load_trainer_state(state_path))
+    teacher = EMATeacher(student, decay=cfg.ema_decay, every=cfg.ema_every)  # never DDP-wrapped
+    opt, sched = cfg.optimizer(student.parameters(), cfg.steps)
+    wrapped = dist.wrap(student, device)
+    step_fn = SelfTrainStep(wrapped, teacher, unl, lab, cfg, device, dist)
+    selector = _Selector(cfg, unl, out, resume and dist.is_main, device)
+    trainer = Trainer(wrapped, opt, sched, step_fn, total_steps=cfg.steps, grad_clip=cfg.grad_clip,
+                      extra_state={"ema": teacher, "selector": selector},
+                      max_nonfinite_in_a_row=cfg.max_nonfinite_in_a_row, dist=dist)
+    if state is not None:
+        state = dict(state)
+        if "selector" not in state.get("extra", {}):  # older states: best_student.json alone
+            state["extra"] = {**state.get("extra", {}), "selector": dist.broadcast(selector.state_dict())}
+        trainer.load_state_dict(state)
     logger = JSONLLogger(out / "log.jsonl", every=cfg.log_every, tensorboard=tensorboard)
-    val_ds = cfg.val_dataset.build() if cfg.val_dataset is not None else None
-    selector = _Selector(cfg, unl, out, resume, device)
+    val_ds = cfg.val_dataset.build() if cfg.val_dataset is not None and dist.is_main else None
     paths = {"student": out / "student.safetensors", "teacher": out / "teacher.safetensors"}
     meta = {"selftrain_config": to_dict(cfg)}
 
     def checkpoint(tr, step):
-        metrics: dict[str, Any] = {}
-        due_val = val_ds is not None and cfg.val_every and (step % cfg.val_every == 0 or step == tr.total_steps)
-        if due_val:
-            for who, m in (("student", tr.model), ("teacher", teacher.module)):
-                for k, v in validate(m, val_ds, iters=cfg.val_iters, device=device).items():
-                    metrics[f"val_{who}_{k}"] = v
-        due_sel = step % cfg.select_interval == 0 or step == tr.total_steps
-        if due_sel:
-            metrics.update(selector.score(tr.model, metrics))
-        if metrics:
-            logger.write({"step": step, **metrics})
-        save_checkpoint(paths["student"], tr.model, step=step, metrics=metrics, extra=meta)
-        save_checkpoint(paths["teacher"], teacher.module, step=step, metrics=metrics,
-                        extra={**meta, "teacher_version": teacher.version})
-        if due_sel:
-            selector.consider(tr.model, step, metrics, meta)
-        atomic_torch_save(tr.state_dict(), state_path)
+        dist.check_replicas({"student": tr.module, "EMA teacher": teacher.module})
+        if dist.is_main:
+            metrics: dict[str, Any] = {}
+            due_val = val_ds is not None and cfg.val_every and (step % cfg.val_every == 0 or step == tr.total_steps)
+            if due_val:
+                for who, m in (("student", tr.module), ("teacher", teacher.module)):
+                    for k, v in validate(m, val_ds, iters=cfg.val_iters, device=device).items():
+                        metrics[f"val_{who}_{k}"] = v
+            due_sel = step % cfg.select_interval == 0 or step == tr.total_steps
+            if due_sel:
+                metrics.update(selector.score(tr.module, metrics))
+            if metrics:
+                logger.write({"step": step, **metrics})
+            save_checkpoint(paths["student"], tr.module, step=step, metrics=metrics, extra=meta)
+            save_checkpoint(paths["teacher"], teacher.module, step=step, metrics=metrics,
+                            extra={**meta, "teacher_version": teacher.version})
+            if due_sel:
+                selector.consider(tr.module, step, metrics, meta)
+        selector.best = dist.broadcast(selector.best)  # rank 0's choice on every rank
+        if dist.is_main:
+            atomic_torch_save(tr.state_dict(), state_path, keep_previous=True)
 
     every = min(cfg.save_every, cfg.select_interval, cfg.val_every or cfg.save_every)
-    trainer.hooks = [EMAHook(teacher), logger, ProgressBar(progress, desc="selftrain"), EveryN(every, checkpoint)]
+    trainer.hooks = [EMAHook(teacher)]
+    if dist.is_main:
+        trainer.hooks += [logger, ProgressBar(progress, desc="selftrain")]
+    trainer.hooks.append(EveryN(every, checkpoint))
     if stop_after is not None:
         trainer.hooks.append(StopAfter(trainer.step + stop_after))
     t0 = time.time()
     if resume is False:
-        start: dict[str, Any] = {}
-        if val_ds is not None and cfg.val_every:
-            m = validate(student, val_ds, iters=cfg.val_iters, device=device)
-            start.update({f"val_student_{k}": v for k, v in m.items()})
-            start.update({f"val_teacher_{k}": v for k, v in m.items()})
-        start.update(selector.score(student, start))
-        logger.write({"step": 0, **start})
-        selector.consider(student, 0, start, meta)
-    trainer.fit()
-    logger.write({"step": trainer.step, "wall_seconds": time.time() - t0,
-                  "cache_hits": step_fn.labeller.hits, "cache_misses": step_fn.labeller.misses})
+        if dist.is_main:
+            start: dict[str, Any] = {}
+            if val_ds is not None and cfg.val_every:
+                m = validate(student, val_ds, iters=cfg.val_iters, device=device)
+                start.update({f"val_student_{k}": v for k, v in m.items()})
+                start.update({f"val_teacher_{k}": v for k, v in m.items()})
+            start.update(selector.score(student, start))
+            logger.write({"step": 0, **start})
+            selector.consider(student, 0, start, meta)
+        selector.best = dist.broadcast(selector.best)
+    fit_run(trainer, out, dist)
+    if dist.is_main:
+        logger.write({"step": trainer.step, "wall_seconds": time.time() - t0,
+                      "cache_hits": step_fn.labeller.hits, "cache_misses": step_fn.labeller.misses})
+    dist.barrier()
     paths["best_student"] = out / "best_student.safetensors"
     return paths
 
@@ -334,6 +371,13 @@ class _Selector:
             for ds, n in zip(unlabelled.datasets, sizes):  # share of select_images by dataset size
                 k = max(1, round(cfg.select_images * n / total))
                 self.images.append((ds, spread_indices(n, k)))
+
+    def state_dict(self) -> dict[str, Any]:
+        """The best choice so far (saved with the trainer state for an exact resume)."""
+        return {"best": dict(self.best)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.best = dict(state["best"])
 
     def score(self, model, metrics: dict[str, Any]) -> dict[str, Any]:
         """The selection metrics of ``model`` (``select_score``: lower is better)."""

@@ -5,15 +5,15 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 
 from cststereo.config import from_dict, replace, to_dict
 from cststereo.engine.batches import DatasetSpec, StepBatches, batch_loader
 from cststereo.engine.hooks import EMAHook, EveryN, JSONLLogger, ProgressBar, StopAfter
-from cststereo.engine.trainer import (Trainer, atomic_torch_save, load_trainer_state, make_optimizer,
-                                      prepare_run_dir)
+from cststereo.engine.distributed import SINGLE, init_distributed
+from cststereo.engine.trainer import OptimConfig, Trainer, atomic_torch_save, fit_run, open_run, unwrap
 from cststereo.errors import ConfigError
 
 
@@ -36,7 +36,11 @@ class AugmentConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(OptimConfig):
+    """Supervised training; lr, weight_decay, pct_start, grad_clip, max_nonfinite_in_a_row and
+    amp come from :class:`cststereo.engine.trainer.OptimConfig`. ``batch_size`` is the global
+    batch of a step (split over the ranks of a distributed run)."""
+
     model: str = "raft_stereo"
     model_kwargs: dict[str, Any] = field(default_factory=dict)
     init: str | None = None  # checkpoint to start from (project or authors' file, or asset name)
@@ -46,10 +50,6 @@ class TrainConfig:
     val_iters: int | None = None
     batch_size: int = 8
     steps: int = 200_000
-    lr: float = 2e-4
-    weight_decay: float = 1e-5
-    pct_start: float = 0.01
-    grad_clip: float = 1.0
     train_iters: int | None = None
     gamma: float = 0.9
     max_disp: float = 700.0
@@ -58,7 +58,6 @@ class TrainConfig:
     save_every: int = 1000
     log_every: int = 10
     num_workers: int = 0
-    amp: Literal["none", "bf16"] = "none"
     device: str = "cpu"
     ema_decay: float | None = None  # also keep an EMA of the weights (saved as ema.safetensors)
 
@@ -139,12 +138,13 @@ def build_model(cfg: TrainConfig, device: torch.device):
     return model.to(device)
 
 
-def supervised_step_fn(model, loader_iter, cfg: TrainConfig, device: torch.device):
-    """The step function of plain supervised training: the next batch, sequence loss."""
+def supervised_step_fn(model, loader_iter, cfg: TrainConfig, device: torch.device, dist=SINGLE):
+    """The step function of plain supervised training: the next batch, sequence loss (``model``
+    may be DDP-wrapped; the batch is then this rank's share, the loss that of the global batch)."""
     from cststereo.losses import sequence_loss
 
-    iters = cfg.train_iters or model.train_iters
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16")
+    iters = cfg.train_iters or unwrap(model).train_iters
+    autocast = cfg.autocast(device)
 
     def step_fn(step: int):
         batch = next(loader_iter)
@@ -153,80 +153,98 @@ def supervised_step_fn(model, loader_iter, cfg: TrainConfig, device: torch.devic
         with autocast:
             out = model(left, right, iters=iters)
         iters_fp32 = [d.float() for d in out.disp_iters]
-        loss, metrics = sequence_loss(iters_fp32, disp, valid, gamma=cfg.gamma, max_disp=cfg.max_disp)
+        loss, metrics = sequence_loss(iters_fp32, disp, valid, gamma=cfg.gamma, max_disp=cfg.max_disp,
+                                      dist=dist if dist.enabled else None)
         return loss, metrics
 
     return step_fn
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
-          tensorboard: bool = True, stop_after: int | None = None) -> Path:
+          tensorboard: bool = True, stop_after: int | None = None, dist_backend: str | None = None) -> Path:
     """Train a model with ``cfg``; writes ``out_dir/{last,best?}.safetensors``, trainer state, logs.
 
     With ``resume`` the run continues from ``out_dir/trainer_state.pt`` exactly where it stopped
-    (same batches, same optimiser and schedule state). ``stop_after`` ends this call after that
-    many steps (resumable). Returns the final checkpoint path.
+    (same batches, same optimiser and schedule state; a damaged last state falls back to
+    ``trainer_state.prev.pt``). ``stop_after`` ends this call after that many steps (resumable).
+    Under torchrun every rank trains its share of each global batch in DistributedDataParallel
+    (``dist_backend``: auto, nccl or gloo); rank 0 alone logs, validates and writes files.
+    Returns the final checkpoint path.
     """
-    from cststereo.models import load_checkpoint, save_checkpoint
+    from cststereo.models import save_checkpoint
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    device = torch.device(cfg.device)
+    dist, device = init_distributed(cfg.device, dist_backend)
+    try:
+        return _train(cfg, out, dist, device, resume, progress, tensorboard, stop_after, save_checkpoint)
+    finally:
+        dist.close()
+
+
+def _train(cfg, out, dist, device, resume, progress, tensorboard, stop_after, save_checkpoint) -> Path:
     torch.manual_seed(cfg.seed)
     if not cfg.datasets:
         raise ConfigError("TrainConfig.datasets is empty: name at least one dataset to train on")
     datasets = [spec.build() for spec in cfg.datasets]
     batches = StepBatches(datasets, [s.weight for s in cfg.datasets], batch_size=cfg.batch_size,
                           transform=build_transform(cfg.augment), seed=cfg.seed, total_steps=cfg.steps)
+    batches.share = dist.share(cfg.batch_size) if dist.enabled else None
     model = build_model(cfg, device)
-    opt, sched = make_optimizer(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                total_steps=cfg.steps, pct_start=cfg.pct_start)
-    state_path = prepare_run_dir(out, to_dict(cfg), resume)
-    start = 0
-    if resume:
-        model.load_state_dict(load_checkpoint(out / "last.safetensors", model=cfg.model).state_dict())
-        state = load_trainer_state(state_path)
-        start = int(state["step"])
-    loader = batch_loader(batches, start, num_workers=cfg.num_workers)
-    logger = JSONLLogger(out / "log.jsonl", every=cfg.log_every, tensorboard=tensorboard)
+    opt, sched = cfg.optimizer(model.parameters(), cfg.steps)
+    state_path, state, start = open_run(out, to_dict(cfg), resume, dist)
     extra = {}
     if cfg.ema_decay is not None:
         from cststereo.selftrain.ema import EMATeacher
 
         extra["ema"] = EMATeacher(model, decay=cfg.ema_decay, every=1)
-    trainer = Trainer(model, opt, sched, supervised_step_fn(model, loader, cfg, device),
-                      total_steps=cfg.steps, grad_clip=cfg.grad_clip, extra_state=extra)
-    if resume:
+    if state is not None and "model" not in state:  # a state saved before it held the weights
+        from cststereo.models import load_checkpoint
+
+        model.load_state_dict(load_checkpoint(out / "last.safetensors", model=cfg.model).state_dict())
+    wrapped = dist.wrap(model, device)
+    loader = batch_loader(batches, start, num_workers=cfg.num_workers)
+    logger = JSONLLogger(out / "log.jsonl", every=cfg.log_every, tensorboard=tensorboard)
+    trainer = Trainer(wrapped, opt, sched, supervised_step_fn(wrapped, loader, cfg, device, dist),
+                      total_steps=cfg.steps, grad_clip=cfg.grad_clip, extra_state=extra,
+                      max_nonfinite_in_a_row=cfg.max_nonfinite_in_a_row, dist=dist)
+    if state is not None:
         trainer.load_state_dict(state)
-    val_ds = cfg.val_dataset.build() if cfg.val_dataset is not None else None
+    val_ds = cfg.val_dataset.build() if cfg.val_dataset is not None and dist.is_main else None
 
     def save(tr, step):
+        replicas = {"model": tr.module, **({"EMA weights": extra["ema"].module} if "ema" in extra else {})}
+        dist.check_replicas(replicas)
+        if not dist.is_main:
+            return None
         metrics = {}
         ema_metrics = {}
         if val_ds is not None and cfg.val_every and (step % cfg.val_every == 0 or step == tr.total_steps):
-            metrics = validate(tr.model, val_ds, iters=cfg.val_iters, device=device)
+            metrics = validate(tr.module, val_ds, iters=cfg.val_iters, device=device)
             row = {f"val_{k}": v for k, v in metrics.items()}
             if "ema" in extra:
                 ema_metrics = validate(extra["ema"].module, val_ds, iters=cfg.val_iters, device=device)
                 row.update({f"val_ema_{k}": v for k, v in ema_metrics.items()})
             logger.write({"step": step, **row})
         meta = {"train_config": to_dict(cfg)}
-        save_checkpoint(out / "last.safetensors", tr.model, step=step, metrics=metrics, extra=meta)
+        save_checkpoint(out / "last.safetensors", tr.module, step=step, metrics=metrics, extra=meta)
         if "ema" in extra:
             save_checkpoint(out / "ema.safetensors", extra["ema"].module, step=step, metrics=ema_metrics,
                             extra={**meta, "ema_decay": cfg.ema_decay})
-        atomic_torch_save(tr.state_dict(), state_path)
+        atomic_torch_save(tr.state_dict(), state_path, keep_previous=True)
         return None
 
     every = cfg.save_every if not cfg.val_every else min(cfg.save_every, cfg.val_every)
-    trainer.hooks = [logger, ProgressBar(progress, desc="train"), EveryN(every, save)]
+    trainer.hooks = [logger, ProgressBar(progress, desc="train")] if dist.is_main else []
+    trainer.hooks.append(EveryN(every, save))
     if "ema" in extra:
         trainer.hooks.insert(0, EMAHook(extra["ema"]))
     if stop_after is not None:
         trainer.hooks.append(StopAfter(start + stop_after))
     t0 = time.time()
-    trainer.fit()
-    logger.write({"step": trainer.step, "wall_seconds": time.time() - t0})
+    fit_run(trainer, out, dist)
+    if dist.is_main:
+        logger.write({"step": trainer.step, "wall_seconds": time.time() - t0})
+    dist.barrier()
     return out / "last.safetensors"
 
 

@@ -3,21 +3,62 @@
 The loop knows nothing of stereo: a ``step_fn(step) -> (loss, logs)`` computes the loss of
 one optimiser step (it draws its own batch deterministically from the step index, which is
 what makes ``--resume`` exact), and hooks do everything else.
+
+A step whose loss or gradient is not finite changes nothing: the optimiser step is skipped
+(hooks see ``logs["skipped"] == 1``, so the EMA does not move either), the skip is counted
+(``nonfinite_total``) and the run stops with :class:`NonFiniteError` only after
+``max_nonfinite_in_a_row`` consecutive skips.
 """
 from __future__ import annotations
 
 import math
 import os
 import time
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Literal, Sequence
 
 import torch
 
 from cststereo.errors import ConfigError, CSTStereoError
+from cststereo.engine.distributed import SINGLE, Dist
 from cststereo.engine.hooks import Hook
 
 StepFn = Callable[[int], "tuple[torch.Tensor, dict[str, float]]"]
+
+
+class NonFiniteError(CSTStereoError):
+    """Too many consecutive steps with a non-finite loss or gradient."""
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """The optimiser fields that ``train`` and ``selftrain`` share (same ``--set`` keys in both).
+
+    max_nonfinite_in_a_row: consecutive skipped (non-finite) steps after which the run stops.
+    amp: ``bf16`` runs the trained model's forward pass under bf16 autocast (losses in float32).
+    """
+
+    lr: float = 2e-4
+    weight_decay: float = 1e-5
+    pct_start: float = 0.01
+    grad_clip: float = 1.0
+    max_nonfinite_in_a_row: int = 10
+    amp: Literal["none", "bf16"] = "none"
+
+    def __post_init__(self) -> None:
+        if self.max_nonfinite_in_a_row < 1:
+            raise ConfigError(f"max_nonfinite_in_a_row must be >= 1, got {self.max_nonfinite_in_a_row}")
+
+    def optimizer(self, params, total_steps: int):
+        """AdamW + one-cycle schedule of these fields over ``total_steps``."""
+        return make_optimizer(params, lr=self.lr, weight_decay=self.weight_decay, total_steps=total_steps,
+                              pct_start=self.pct_start)
+
+    def autocast(self, device: torch.device):
+        """The autocast context of the trained model's forward pass."""
+        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.amp == "bf16")
 
 
 def make_optimizer(params, *, lr: float, weight_decay: float, total_steps: int,
@@ -30,16 +71,25 @@ def make_optimizer(params, *, lr: float, weight_decay: float, total_steps: int,
     return opt, sched
 
 
+def unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    """The module inside a (Distributed)DataParallel wrapper, else the model itself."""
+    wrappers = (torch.nn.parallel.DistributedDataParallel, torch.nn.DataParallel)
+    return model.module if isinstance(model, wrappers) else model
+
+
 class Trainer:
     """Runs ``total_steps`` optimiser steps of ``step_fn`` with gradient clipping and hooks.
 
-    ``state`` is a dict of extra objects with ``state_dict``/``load_state_dict`` (for example the
-    EMA teacher) saved with the trainer state for an exact resume.
+    ``extra_state`` is a dict of extra objects with ``state_dict``/``load_state_dict`` (for
+    example the EMA teacher) saved with the trainer state for an exact resume; the state holds
+    the model's weights too. ``model`` may be wrapped in DistributedDataParallel (``dist``
+    then averages the logged values over the ranks; every rank takes the same skip decisions).
     """
 
     def __init__(self, model: torch.nn.Module, optimizer, scheduler, step_fn: StepFn, *,
                  total_steps: int, grad_clip: float | None = 1.0, hooks: Sequence[Hook] = (),
-                 extra_state: dict | None = None):
+                 extra_state: dict | None = None, max_nonfinite_in_a_row: int = 10,
+                 dist: Dist = SINGLE):
         self.model = model
         self.optimizer = optimizer
         self.scheduler = scheduler
@@ -50,6 +100,15 @@ class Trainer:
         self.extra_state = dict(extra_state or {})
         self.step = 0
         self.stop_requested = False
+        self.max_nonfinite_in_a_row = int(max_nonfinite_in_a_row)
+        self.nonfinite_total = 0
+        self.nonfinite_in_a_row = 0
+        self.dist = dist
+
+    @property
+    def module(self) -> torch.nn.Module:
+        """The trained model without its DDP wrapper."""
+        return unwrap(self.model)
 
     def fit(self) -> int:
         for h in self.hooks:
@@ -60,6 +119,13 @@ class Trainer:
                 self.step += 1
                 for h in self.hooks:
                     h.after_step(self, self.step, logs)
+                if self.nonfinite_in_a_row >= self.max_nonfinite_in_a_row:
+                    k = self.nonfinite_in_a_row
+                    raise NonFiniteError(
+                        f"the loss or the gradients were not finite in {k} consecutive steps "
+                        f"({self.step - k + 1}..{self.step}; max_nonfinite_in_a_row={self.max_nonfinite_in_a_row}): "
+                        "training diverged and was stopped; the weights are those of the last finite step; "
+                        "lower the learning rate (lr) or check the input data for NaN/inf")
         finally:
             for h in self.hooks:
                 h.on_end(self)
@@ -69,33 +135,55 @@ class Trainer:
         t0 = time.perf_counter()
         self.model.train()
         loss, logs = self.step_fn(step)
-        if not torch.isfinite(loss):
-            raise CSTStereoError(
-                f"loss is {float(loss.detach())} at step {step}: training diverged; lower the learning rate "
-                "or check the input data for NaN/inf")
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.backward()  # on every rank, finite or not: DDP reduces the gradients here
+        loss_value = float(self.dist.mean_logs({"loss": float(loss.detach())})["loss"])
+        params = [p for p in self.module.parameters() if p.grad is not None]
         if self.grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
-        self.optimizer.step()
-        self.scheduler.step()
-        logs = {k: float(v) for k, v in logs.items()}
-        logs["loss"] = float(loss.detach())
+            norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
+        else:
+            norm = torch.nn.utils.get_total_norm([p.grad for p in params]) if params else torch.zeros(())
+        finite = math.isfinite(loss_value) and bool(torch.isfinite(norm))
+        if finite:
+            self.optimizer.step()
+            self.nonfinite_in_a_row = 0
+        else:  # nothing moves; the schedule still advances so that lr stays a function of the step
+            self.optimizer.zero_grad(set_to_none=True)
+            self.nonfinite_total += 1
+            self.nonfinite_in_a_row += 1
+        with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()" after a skip
+            warnings.simplefilter("ignore", UserWarning)
+            self.scheduler.step()
+        logs = self.dist.mean_logs({k: float(v) for k, v in logs.items()})
+        logs["loss"] = loss_value
         logs["lr"] = float(self.scheduler.get_last_lr()[0])
         logs["step_time"] = time.perf_counter() - t0
+        logs["skipped"] = 0.0 if finite else 1.0
+        logs["nonfinite_total"] = float(self.nonfinite_total)
+        if not finite:
+            for h in self.hooks:
+                getattr(h, "on_skip", lambda *a: None)(self, step + 1, loss_value, float(norm))
         return logs
 
     # -- exact resume -------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {
             "step": self.step,
+            "model": self.module.state_dict(),
+            "nonfinite": {"total": self.nonfinite_total, "in_a_row": self.nonfinite_in_a_row},
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "extra": {k: v.state_dict() for k, v in self.extra_state.items()},
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore step, weights (when the state holds them), optimiser, schedule and extras."""
         self.step = int(state["step"])
+        if "model" in state:
+            self.module.load_state_dict(state["model"])
+        nonfinite = state.get("nonfinite", {})
+        self.nonfinite_total = int(nonfinite.get("total", 0))
+        self.nonfinite_in_a_row = int(nonfinite.get("in_a_row", 0))
         self.optimizer.load_state_dict(state["optimizer"])
         sched = dict(state["scheduler"])
         stretched = "total_steps" in sched and getattr(self.scheduler, "total_steps", None) not in (
@@ -106,8 +194,6 @@ class Trainer:
                     sched[key] = getattr(self.scheduler, key)
         self.scheduler.load_state_dict(sched)
         if stretched:
-            import warnings
-
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 lrs = self.scheduler.get_lr()
@@ -120,31 +206,155 @@ class Trainer:
             self.extra_state[k].load_state_dict(v)
 
 
-def atomic_torch_save(obj, path: str | os.PathLike) -> None:
-    """torch.save to a temporary file in the same folder, then rename: never a half-written file."""
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # not possible on every platform (Windows)
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_torch_save(obj, path: str | os.PathLike, keep_previous: bool = False) -> None:
+    """torch.save to a temporary file in the same folder, flushed to disk, then renamed over
+    ``path``: a crash leaves the old file or the new one, never a half-written one. With
+    ``keep_previous`` the file it replaces stays as :func:`previous_path` (``x.prev.pt``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if keep_previous and path.exists():
+            prev, prev_tmp = previous_path(path), path.with_name(f".{path.name}.prevtmp{os.getpid()}")
+            try:
+                os.link(path, prev_tmp)  # path stays in place until the new file replaces it
+            except OSError:
+                import shutil
+
+                shutil.copy2(path, prev_tmp)
+            os.replace(prev_tmp, prev)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    _fsync_dir(path.parent)
+
+
+def previous_path(path: str | os.PathLike) -> Path:
+    """Where :func:`atomic_torch_save` keeps the previous version: ``trainer_state.prev.pt``."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
 
 
 def load_trainer_state(path: str | os.PathLike) -> dict:
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise
     except Exception as exc:
         raise CSTStereoError(f"cannot read trainer state {path}: {exc}; it may be corrupt, "
                              "resume from an earlier run directory or start afresh") from None
+    if not isinstance(state, dict):
+        raise CSTStereoError(f"cannot read trainer state {path}: not a dict; it may be corrupt")
+    return state
+
+
+def _read_run_state(path: Path) -> dict:
+    state = load_trainer_state(path)
+    if "step" not in state:
+        raise CSTStereoError(f"cannot read trainer state {path}: it has no step; it may be corrupt")
+    return state
+
+
+def load_resume_state(out: str | os.PathLike, warn: bool = True) -> tuple[dict, Path]:
+    """The trainer state to resume the run in ``out`` from, and its file.
+
+    ``trainer_state.pt`` when it reads; when it is missing, partial or corrupt, the previous good
+    one (``trainer_state.prev.pt``) with a warning naming both files; else a CSTStereoError.
+    """
+    path = Path(out) / STATE_FILE
+    prev = previous_path(path)
+    try:
+        return _read_run_state(path), path
+    except (FileNotFoundError, CSTStereoError) as exc:
+        first = "is missing" if isinstance(exc, FileNotFoundError) else "is unreadable (partial or corrupt)"
+        if not prev.exists():
+            if isinstance(exc, FileNotFoundError):
+                raise
+            raise CSTStereoError(f"{exc}; there is no previous trainer state {prev.name} to fall back to") from None
+    try:
+        state = _read_run_state(prev)
+    except CSTStereoError:
+        raise CSTStereoError(f"trainer state {path} {first} and the previous one {prev} is unreadable too; "
+                             "start the run afresh (--overwrite)") from None
+    if warn:
+        warnings.warn(f"trainer state {path} {first}; resuming from the previous good one {prev} "
+                      f"(step {int(state['step'])})", stacklevel=2)
+    return state, prev
+
+
+def remove_stale_temps(out: str | os.PathLike) -> list[str]:
+    """Delete the temporary files a killed run left in ``out`` (``.NAME.tmp*`` of the atomic writes)."""
+    removed = []
+    out = Path(out)
+    if not out.is_dir():
+        return removed
+    for p in sorted(out.iterdir()):
+        if p.is_file() and _is_temp(p.name):
+            p.unlink()
+            removed.append(p.name)
+    return removed
+
+
+def _is_temp(name: str) -> bool:
+    stems = RUN_FILES + (STATE_FILE,)
+    return name.startswith(".") and (
+        any(name.startswith(f".{s}.tmp") or name.startswith(f".{s}.prevtmp") for s in stems)
+        or (name.endswith(".tmp") and ".safetensors." in name))
+
+
+def trim_log(path: str | os.PathLike, step: int) -> int:
+    """Drop the rows of ``log.jsonl`` after ``step`` (written after the state a resume starts
+    from, so the resumed run logs them again); returns the number of rows dropped."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text().splitlines():
+        try:
+            row_step = json.loads(line).get("step", 0)
+        except ValueError:  # a row cut by the kill
+            dropped += 1
+            continue
+        if isinstance(row_step, (int, float)) and row_step > step:
+            dropped += 1
+        else:
+            kept.append(line)
+    if dropped:
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        tmp.write_text("".join(line + "\n" for line in kept))
+        os.replace(tmp, path)
+    return dropped
 
 
 # Files a training run writes into its directory (``--overwrite`` removes them, every top-level
 # ``*.safetensors`` too); a directory holding any of RUN_MARKERS holds a run.
-RUN_MARKERS = ("config.json", "trainer_state.pt", "log.jsonl")
-RUN_FILES = RUN_MARKERS + ("best_student.json",)
-# Config keys a resume may change: the length of the run and where it runs.
-RESUME_MAY_CHANGE = ("steps", "device")
+STATE_FILE = "trainer_state.pt"
+RUN_MARKERS = ("config.json", STATE_FILE, "log.jsonl")
+RUN_FILES = RUN_MARKERS + ("best_student.json", "trainer_state.prev.pt")
+# Config keys a resume may change: the length of the run, where it runs, the divergence patience.
+RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row")
+# Keys added after runs were saved without them: a saved config lacking one ran with this value.
+ADDED_KEYS = {"amp": "none", "max_nonfinite_in_a_row": 10}
 
 
 def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -167,10 +377,16 @@ def holds_run(out: Path) -> bool:
 
 def saved_step(out: Path) -> int | None:
     """The step of the trainer state saved in ``out`` (None when there is none)."""
-    path = Path(out) / "trainer_state.pt"
-    if not path.exists():
+    out = Path(out)
+    if not has_state(out):
         return None
-    return int(load_trainer_state(path)["step"])
+    return int(load_resume_state(out, warn=False)[0]["step"])
+
+
+def has_state(out: Path) -> bool:
+    """True when ``out`` holds a trainer state (the last or the previous one) to resume from."""
+    path = Path(out) / STATE_FILE
+    return path.exists() or previous_path(path).exists()
 
 
 def clear_run_dir(out: Path) -> list[str]:
@@ -183,7 +399,7 @@ def clear_run_dir(out: Path) -> list[str]:
     if not out.is_dir():
         return removed
     for p in sorted(out.iterdir()):
-        run_file = p.name in RUN_FILES or p.suffix == ".safetensors" or p.name.startswith(".trainer_state.pt.tmp")
+        run_file = p.name in RUN_FILES or p.suffix == ".safetensors" or _is_temp(p.name)
         if p.is_file() and run_file:
             p.unlink()
             removed.append(p.name)
@@ -205,7 +421,8 @@ def check_resume_config(out: Path, cfg_dict: dict) -> dict:
     if not path.exists():
         raise ConfigError(f"--resume: no config.json in {out}; run without --resume to start")
     saved = json.loads(path.read_text())
-    keys = [k for k in config_diff(saved, cfg_dict) if k not in RESUME_MAY_CHANGE]
+    keys = [k for k in config_diff(saved, cfg_dict) if k not in RESUME_MAY_CHANGE
+            and not (k not in saved and k in ADDED_KEYS and cfg_dict.get(k) == ADDED_KEYS[k])]
     if keys:
         shown = ", ".join(f"{k} ({_lookup(saved, k)!r} saved, {_lookup(cfg_dict, k)!r} now)" for k in keys[:6])
         more = f" and {len(keys) - 6} more" if len(keys) > 6 else ""
@@ -232,13 +449,41 @@ def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool) -> Path:
     """
     import json
 
-    state_path = out / "trainer_state.pt"
+    state_path = out / STATE_FILE
     if resume:
-        if not state_path.exists():
+        if not has_state(out):
             raise ConfigError(f"--resume: no trainer state in {out}; run without --resume to start")
         check_resume_config(out, cfg_dict)
     (out / "config.json").write_text(json.dumps(cfg_dict, indent=2))
     return state_path
+
+
+def open_run(out: Path, cfg_dict: dict, resume: bool, dist: Dist = SINGLE) -> tuple[Path, dict | None, int]:
+    """Rank 0 checks (resume) or writes the run directory and reads the state to resume from
+    (the previous one when the last is damaged), which every rank then gets: (state path, state
+    or None, start step)."""
+    state = None
+    if dist.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        prepare_run_dir(out, cfg_dict, resume)
+        if resume:
+            remove_stale_temps(out)
+            state = load_resume_state(out)[0]
+            trim_log(out / "log.jsonl", int(state["step"]))
+    state_path = out / STATE_FILE
+    state = dist.broadcast(state)
+    return state_path, state, (int(state["step"]) if state is not None else 0)
+
+
+def fit_run(trainer: Trainer, out: Path, dist: Dist = SINGLE) -> None:
+    """``trainer.fit()``; a stop for non-finite steps names the last checkpoint, which is usable."""
+    try:
+        trainer.fit()
+    except NonFiniteError as exc:
+        step = saved_step(out) if dist.is_main else None
+        where = (f"; the last checkpoint in {out} (step {step}) is usable" if step is not None
+                 else "; no checkpoint was saved yet")
+        raise NonFiniteError(f"{exc}{where}") from None
 
 
 def is_finite_number(x) -> bool:
