@@ -126,10 +126,12 @@ class Dist:
             return model
         from torch.nn.parallel import DistributedDataParallel
 
+        # some configurations leave parameters out of the forward pass (e.g. context heads of
+        # unused GRU levels): DDP must not wait for their gradients
         if device.type == "cuda":
             model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-            return DistributedDataParallel(model, device_ids=[device.index])
-        return DistributedDataParallel(model)
+            return DistributedDataParallel(model, device_ids=[device.index], find_unused_parameters=True)
+        return DistributedDataParallel(model, find_unused_parameters=True)
 
     def close(self) -> None:
         if self.owns_group:
