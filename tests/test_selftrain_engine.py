@@ -150,3 +150,26 @@ def test_crop_teacher_mode_and_mixed_labelled_batches(init_ckpt):
     # the labelled sample's weight is 1 wherever GT exists (dense synthetic GT: everywhere)
     parts = [fn._one(k, d, i, pool, torch.Generator().manual_seed(0)) for k, d, i, pool in fn._items(0)]
     assert [p[2] is not None for p in parts] == [False, True]
+
+
+def test_selftrain_bf16_autocast_runs_the_student_in_bf16():
+    """amp=bf16: the student's forward runs under bf16 autocast (a different, close loss; float32
+    gradients and weights); the teacher's pseudo-labels stay float32 and identical."""
+    student = load_checkpoint("raft_stereo_tiny-synth")
+    pool = StepBatches([SYN.build(labels=False)], [1.0], batch_size=2, transform=None, seed=1, total_steps=2)
+    out = {}
+    for amp in ("none", "bf16"):
+        cfg = _cfg("raft_stereo_tiny-synth", amp=amp)
+        teacher = EMATeacher(student, decay=0.5, every=2)
+        fn = SelfTrainStep(student, teacher, pool, None, cfg, torch.device("cpu"))
+        student.zero_grad()
+        loss, _ = fn(0)
+        loss.backward()
+        grads = [p.grad for p in student.parameters() if p.grad is not None]
+        assert loss.dtype == torch.float32 and all(g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
+        label = next(iter(fn.labeller._cache.values()))["disp"]
+        out[amp] = (float(loss.detach()), label)
+    (l32, lab32), (l16, lab16) = out["none"], out["bf16"]
+    assert l16 != l32 and abs(l16 - l32) < 0.1 * l32
+    assert lab16.dtype == torch.float32 and torch.equal(lab16, lab32)
+    assert all(p.dtype == torch.float32 for p in student.parameters())

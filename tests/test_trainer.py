@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from cststereo.engine.hooks import EveryN, JSONLLogger
-from cststereo.engine.trainer import Trainer, atomic_torch_save, load_trainer_state, make_optimizer
+from cststereo.engine.trainer import NonFiniteError, Trainer, atomic_torch_save, load_trainer_state, make_optimizer
 from cststereo.errors import CSTStereoError
 
 
@@ -58,12 +58,98 @@ def test_training_reduces_loss_and_logs(tmp_path):
     assert [r["val"] for r in rows if "val" in r] == [25.0, 50.0, 60.0]
 
 
-def test_nonfinite_loss_is_an_error():
-    model = torch.nn.Linear(1, 1)
-    opt, sched = make_optimizer(model.parameters(), lr=1e-3, weight_decay=0.0, total_steps=3)
-    fn = lambda step: (model(torch.ones(1, 1)).sum() * float("nan"), {})  # noqa: E731
-    with pytest.raises(CSTStereoError, match="diverged"):
-        Trainer(model, opt, sched, fn, total_steps=3).fit()
+def _toy_nonfinite(bad: dict[int, str], total: int, tmp_path=None, max_in_a_row=10):
+    """The toy regression run with a non-finite loss ("loss") or gradient ("grad") at given steps."""
+    from cststereo.engine.hooks import EMAHook
+    from cststereo.selftrain.ema import EMATeacher
+
+    model, opt, sched, fn = _setup(total)
+    x0 = torch.zeros(1, 3)
+
+    def step_fn(step):
+        loss, logs = fn(step)
+        if bad.get(step) == "loss":
+            loss = loss * float("nan")
+        elif bad.get(step) == "grad":  # finite value (0), infinite derivative
+            w = model.weight
+            loss = loss + torch.sqrt((w - w.detach()).abs()).sum() + 0 * x0.sum()
+        return loss, logs
+
+    ema = EMATeacher(model, decay=0.5, every=1)
+    seen = [(model.weight.detach().clone(), ema.module.weight.clone())]  # then one entry per step
+    log = JSONLLogger(tmp_path / "log.jsonl", every=5, tensorboard=False) if tmp_path else None
+    record = EveryN(1, lambda tr, step: seen.append((model.weight.detach().clone(), ema.module.weight.clone())))
+    hooks = [EMAHook(ema), record] + ([log] if log else [])
+    tr = Trainer(model, opt, sched, step_fn, total_steps=total, hooks=hooks, extra_state={"ema": ema},
+                 max_nonfinite_in_a_row=max_in_a_row)
+    return tr, ema, seen
+
+
+def test_nonfinite_steps_are_skipped_counted_and_logged(tmp_path):
+    tr, ema, seen = _toy_nonfinite({2: "loss", 3: "grad", 6: "loss"}, 10, tmp_path)
+    tr.fit()
+    assert tr.step == 10 and tr.nonfinite_total == 3 and tr.nonfinite_in_a_row == 0
+    for s in range(10):  # seen[s + 1]: after step index s
+        (w0, t0), (w1, t1) = seen[s], seen[s + 1]
+        moved = not torch.equal(w0, w1)
+        assert moved == (s not in (2, 3, 6)), s  # a skipped step moves neither student nor EMA
+        assert (not torch.equal(t0, t1)) == moved
+    assert ema.version == 7 and torch.isfinite(tr.model.weight).all()
+    rows = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    skips = [r for r in rows if r.get("nonfinite_skip")]
+    assert [r["step"] for r in skips] == [3, 4, 7] and [r["nonfinite_total"] for r in skips] == [1, 2, 3]
+    assert [r["nonfinite_in_a_row"] for r in skips] == [1, 2, 1]
+    assert skips[0]["loss"] is None and skips[1]["loss"] > 0 and skips[1]["grad_norm"] is None  # finite loss
+    windows = [r for r in rows if "skipped" in r]
+    assert [r["nonfinite_total"] for r in windows] == [2.0, 3.0] and windows[0]["skipped"] == pytest.approx(0.4)
+    state = tr.state_dict()
+    assert state["nonfinite"] == {"total": 3, "in_a_row": 0}
+
+
+def test_nonfinite_stops_after_max_in_a_row_with_finite_weights():
+    tr, ema, seen = _toy_nonfinite({s: "loss" for s in range(2, 20)}, 20, max_in_a_row=3)
+    with pytest.raises(NonFiniteError, match=r"3 consecutive steps \(3\.\.5; max_nonfinite_in_a_row=3\)"):
+        tr.fit()
+    assert tr.step == 5 and tr.nonfinite_total == 3
+    assert torch.equal(seen[-1][0], seen[2][0]) and torch.isfinite(seen[-1][0]).all()
+    assert ema.version == 2
+
+
+def test_nonfinite_selftrain_stops_cleanly_with_a_usable_checkpoint(init_ckpt, tmp_path, monkeypatch, capsys):
+    from cststereo.engine import selftrain as ST
+    from cststereo.models import load_checkpoint, read_checkpoint_metadata
+
+    real = ST.SelfTrainStep.__call__
+
+    def poisoned(self, step):
+        loss, logs = real(self, step)
+        return (loss * float("inf") if step >= 1 else loss), logs
+
+    monkeypatch.setattr(ST.SelfTrainStep, "__call__", poisoned)
+    from cststereo.cli import main
+
+    out = tmp_path / "run"
+    rc = main(["selftrain", "--init", init_ckpt, "--unlabelled", "synthetic", "--data", "preset=target_weak",
+               "--data", "n=2", "--data", "size=[48,80]", "--out", str(out), "--no-progress", "--set", "steps=6",
+               "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=2", "--set", "filters.iters=3",
+               "--set", "filters.filter=ipcf", "--set", "select=last", "--set", "ema_every=1", "--set", "save_every=1",
+               "--set", "max_nonfinite_in_a_row=2"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and "2 consecutive steps (2..3" in last and "(step 3) is usable" in last
+    assert err.count("non-finite loss") == 2  # one warning line per skipped step
+    student = load_checkpoint(out / "student.safetensors")
+    assert read_checkpoint_metadata(out / "student.safetensors")["step"] == 3
+    assert all(torch.isfinite(v).all() for v in student.state_dict().values() if v.is_floating_point())
+    # the skipped steps 2 and 3 changed nothing: the saved states of steps 2 and 3 hold the step-1 weights
+    state3 = torch.load(out / "trainer_state.pt", weights_only=True)
+    state2 = torch.load(out / "trainer_state.prev.pt", weights_only=True)
+    assert state3["step"] == 3 and state2["step"] == 2
+    assert all(torch.equal(state3["model"][k], state2["model"][k]) for k in state3["model"])
+    init = load_checkpoint(init_ckpt).state_dict()
+    assert any(not torch.equal(state3["model"][k], init[k]) for k in init if init[k].is_floating_point())
+    assert state3["extra"]["ema"]["version"] == 1 and state3["nonfinite"] == {"total": 2, "in_a_row": 2}
 
 
 def test_corrupt_state_is_a_clear_error(tmp_path):

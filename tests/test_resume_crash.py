@@ -1,0 +1,137 @@
+"""Crash-proof resume: a selftrain run SIGKILLed after a checkpoint and again in the middle of
+writing one, or left with a damaged last trainer state, resumes to the uninterrupted numbers."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from cststereo.cli import main
+from cststereo.engine.trainer import saved_step
+
+ARGS = ["selftrain", "--init", "raft_stereo_tiny-synth", "--unlabelled", "synthetic", "--data", "preset=target_weak",
+        "--data", "n=3", "--data", "size=[48,80]", "--no-progress", "--threads", "1"]
+for _k, _v in {"steps": 4, "batch_size": 2, "crop": "[32,64]", "train_iters": 2, "filters.iters": 3,
+               "filters.filter": "ipcf", "ema_every": 1, "ema_decay": 0.5, "save_every": 1, "log_every": 1,
+               "select": "last", "lr": 1e-3}.items():
+    ARGS += ["--set", f"{_k}={_v}"]
+# In the child: the first trainer-state save writes half of its bytes, then the process SIGKILLs itself.
+KILL_MID_SAVE = """
+import io, os, signal, sys, torch
+real = torch.save
+def save(obj, f, *a, **k):
+    if isinstance(obj, dict) and "optimizer" in obj:
+        buf = io.BytesIO(); real(obj, buf, *a, **k); data = buf.getvalue()
+        f.write(data[: len(data) // 2]); f.flush(); os.fsync(f.fileno())
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(obj, f, *a, **k)
+torch.save = save
+from cststereo.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _losses(out):
+    rows = [json.loads(x) for x in open(Path(out) / "log.jsonl")]
+    losses = [(r["step"], r["loss"]) for r in rows if "loss" in r]
+    assert len(losses) == len({s for s, _ in losses}), "a step was logged twice"
+    return dict(losses)
+
+
+def _weights(out):
+    state = torch.load(Path(out) / "trainer_state.pt", weights_only=True)
+    return state["model"], state["extra"]["ema"]["module"]
+
+
+def _same(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    assert main([*ARGS, "--out", str(out)]) == 0
+    return _losses(out), _weights(out)
+
+
+def _child(args, code=None):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-c", code, *args] if code else [sys.executable, "-m", "cststereo", *args]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_sigkill_after_a_checkpoint_and_mid_save_resumes_exactly(tmp_path, reference):
+    out = tmp_path / "run"
+    # 1. SIGKILL from outside as soon as the first checkpoint is on disk
+    proc = _child([*ARGS, "--out", str(out)])
+    deadline = time.time() + 120
+    while not (out / "trainer_state.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    first = saved_step(out)
+    assert first is not None and 1 <= first < 4
+    # 2. resume; killed while writing the next trainer state (after the student/teacher exports)
+    proc = _child([*ARGS[:1], "--out", str(out), "--resume", "--no-progress", "--threads", "1"], KILL_MID_SAVE)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == -signal.SIGKILL, err[-2000:]
+    partial = [p for p in out.iterdir() if p.name.startswith(".trainer_state.pt.tmp")]
+    assert partial and partial[0].stat().st_size > 0
+    from cststereo.models import read_checkpoint_metadata
+
+    assert read_checkpoint_metadata(out / "student.safetensors")["step"] == first + 1  # newer than the state
+    assert saved_step(out) == first
+    # 3. resume to the end: the same losses and bit-identical student and teacher
+    assert main([*ARGS[:1], "--out", str(out), "--resume", "--no-progress", "--threads", "1"]) == 0
+    assert not [p for p in out.iterdir() if ".tmp" in p.name]
+    losses, (student, teacher) = reference
+    assert _losses(out) == losses
+    got_s, got_t = _weights(out)
+    assert _same(got_s, student) and _same(got_t, teacher)
+
+
+def test_corrupt_last_state_falls_back_to_previous_with_a_warning(tmp_path, reference, capsys):
+    from cststereo.config import from_dict
+    from cststereo.engine.selftrain import SelfTrainConfig, selftrain
+
+    out = tmp_path / "run"
+    assert main([*ARGS, "--out", str(tmp_path / "cfg"), "--print-config"]) == 0
+    cfg = from_dict(SelfTrainConfig, json.loads(capsys.readouterr().out))
+    selftrain(cfg, out, progress=False, tensorboard=False, stop_after=2)
+    assert saved_step(out) == 2 and (out / "trainer_state.prev.pt").exists()
+    data = (out / "trainer_state.pt").read_bytes()
+    (out / "trainer_state.pt").write_bytes(data[: len(data) // 3])  # a partial last state
+    with pytest.warns(UserWarning, match=r"trainer_state\.pt is unreadable.*trainer_state\.prev\.pt \(step 1\)"):
+        assert main([*ARGS[:1], "--out", str(out), "--resume", "--no-progress", "--threads", "1"]) == 0
+    losses, (student, teacher) = reference
+    assert _losses(out) == losses
+    got_s, got_t = _weights(out)
+    assert _same(got_s, student) and _same(got_t, teacher)
+    # both damaged: a clear error naming both files
+    (out / "trainer_state.pt").write_bytes(b"junk")
+    (out / "trainer_state.prev.pt").write_bytes(b"junk")
+    assert main([*ARGS[:1], "--out", str(out), "--resume", "--set", "steps=6"]) == 1
+    err = capsys.readouterr().err
+    assert "trainer_state.pt" in err and "trainer_state.prev.pt" in err and "Traceback" not in err
+
+
+def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
+    """config.json of runs saved before amp / max_nonfinite_in_a_row existed still resumes."""
+    from cststereo.config import replace, to_dict
+    from cststereo.engine.selftrain import SelfTrainConfig
+    from cststereo.engine.trainer import check_resume_config
+    from cststereo.errors import ConfigError
+
+    cfg = to_dict(SelfTrainConfig(init="x"))
+    old = {k: v for k, v in cfg.items() if k not in ("amp", "max_nonfinite_in_a_row")}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert check_resume_config(tmp_path, cfg) == old
+    assert check_resume_config(tmp_path, {**cfg, "max_nonfinite_in_a_row": 3}) == old  # may change
+    with pytest.raises(ConfigError, match=r"amp \('<absent>' saved, 'bf16' now\)"):
+        check_resume_config(tmp_path, to_dict(replace(SelfTrainConfig(init="x"), {"amp": "bf16"})))
