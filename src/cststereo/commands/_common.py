@@ -96,6 +96,9 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
                         "(--set steps=N extends the run)")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh in an --out that holds a run (deletes its checkpoints, trainer state and log)")
+    p.add_argument("--dist-backend", choices=["auto", "nccl", "gloo"], default=None,
+                   help="torch.distributed backend under torchrun (default auto: nccl on CUDA, gloo on CPU; "
+                        "or $CSTSTEREO_DIST_BACKEND)")
 
 
 def resume_alone_config(cls, out: str):

@@ -25,8 +25,13 @@ Examples:
   cststereo selftrain --preset tiny-target --out runs/cst_synth --set filters.mode=hard
   cststereo selftrain --init raftstereo-sceneflow.pth --set model=raft_stereo \\
       --unlabelled holopix50k --root Holopix50k --set crop=[320,720] --out runs/holo
-(the last with the authors' RAFT-Stereo weights; on a GPU add --device cuda). The first writes
+  torchrun --nproc_per_node 2 -m cststereo selftrain --preset tiny-target --out runs/cst2
+(the third with the authors' RAFT-Stereo weights; on a GPU add --device cuda; the last on 2
+processes: batch_size is the global batch, see docs/distributed.md). The first writes
 runs/cst/best_student.safetensors, the checkpoint to use next (the run's last line says why).
+A killed run resumes exactly with --resume (a damaged last trainer state falls back to the
+previous one, trainer_state.prev.pt); a non-finite loss or gradient skips the step, and the
+run stops after max_nonfinite_in_a_row (default 10) such steps in a row.
 """
 
 
@@ -57,6 +62,7 @@ def run(args) -> int:
     from cststereo.commands import _common as C
     from cststereo.config import from_dict, parse_overrides, replace, to_dict
     from cststereo.engine import selftrain as ST
+    from cststereo.engine.distributed import is_main_process
     from cststereo.engine.trainer import check_resume_config, saved_step
     from cststereo.errors import ConfigError
     from cststereo.selftrain.ema import parse_every
@@ -123,10 +129,13 @@ def run(args) -> int:
               "never updated and teacher.safetensors stays the --init model; lower it (e.g. --set "
               f"ema_every={max(1, cfg.steps // 10)}) or write ema_every=never to mean it", file=sys.stderr)
     progress = "lines" if args.no_progress else True
-    paths = C.guard_run(lambda: ST.selftrain(cfg, args.out, resume=args.resume, progress=progress),
+    paths = C.guard_run(lambda: ST.selftrain(cfg, args.out, resume=args.resume, progress=progress,
+                                             dist_backend=args.dist_backend),
                         args, command="selftrain", created=created, total_steps=cfg.steps)
     if not isinstance(paths, dict):  # interrupted: the exit code
         return paths
+    if not is_main_process():
+        return 0
     for k, v in paths.items():
         print(f"{k}: {v}")
     print(recommendation(args.out, cfg))

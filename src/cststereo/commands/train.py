@@ -21,6 +21,8 @@ Examples:
   cststereo train --preset tiny-synth --out runs/tiny500 --set steps=500 --set lr=2e-4
   cststereo train --out runs/tiny --resume
   cststereo train --out runs/tiny --resume --set steps=4000
+  torchrun --nproc_per_node 4 -m cststereo train --preset sceneflow --device cuda --out runs/sf
+(the last: DistributedDataParallel on 4 GPUs, batch_size is the global batch; see docs/distributed.md)
 """
 
 
@@ -43,6 +45,7 @@ def run(args) -> int:
     from cststereo.commands import _common as C
     from cststereo.config import parse_overrides, replace, to_dict
     from cststereo.engine import supervised as S
+    from cststereo.engine.distributed import is_main_process
     from cststereo.engine.trainer import check_resume_config, saved_step
     from cststereo.errors import ConfigError
 
@@ -75,9 +78,11 @@ def run(args) -> int:
             print(C.finished_message("train", args, step, cfg.steps))
             return 0
     progress = "lines" if args.no_progress else True
-    path = C.guard_run(lambda: S.train(cfg, args.out, resume=args.resume, progress=progress),
+    path = C.guard_run(lambda: S.train(cfg, args.out, resume=args.resume, progress=progress,
+                                       dist_backend=args.dist_backend),
                        args, command="train", created=created, total_steps=cfg.steps)
     if isinstance(path, int):  # interrupted: the exit code
         return path
-    print(f"checkpoint: {path}")
+    if is_main_process():
+        print(f"checkpoint: {path}")
     return 0
