@@ -163,8 +163,11 @@ class ProgressBar(Hook):
         print(", ".join(parts), file=self._out(), flush=True)
 
     def on_skip(self, trainer, step: int, loss: float, grad_norm: float) -> None:
-        if self.enabled:
-            print(f"{self.desc}: warning: {_skip_text(trainer, step, loss, grad_norm)}", file=self._out(), flush=True)
+        text = f"{self.desc}: warning: {_skip_text(trainer, step, loss, grad_norm)}"
+        if self.bar is not None:
+            self.bar.write(text, file=self._out())
+        elif self.enabled:
+            print(text, file=self._out(), flush=True)
 
     def on_end(self, trainer) -> None:
         if self.bar is not None:
