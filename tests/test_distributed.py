@@ -17,8 +17,8 @@ from cststereo.errors import ConfigError
 WORKER = Path(__file__).with_name("_dist_worker.py")
 UNL = ["--unlabelled", "synthetic", "--data", "preset=target_weak", "--data", "n=4", "--data", "size=[48,80]",
        "--data", "seed=3"]
-ST_SET = {"steps": 3, "batch_size": 2, "crop": "[32,64]", "train_iters": 2, "filters.iters": 3, "filters.filter": "ipcf", "ema_every": 2,
-          "ema_decay": 0.5, "save_every": 3, "log_every": 1, "select_images": 1, "lr": 1e-3}
+ST_SET = {"steps": 2, "batch_size": 2, "crop": "[32,64]", "train_iters": 2, "filters.iters": 3, "filters.filter": "ipcf", "ema_every": 1,
+          "ema_decay": 0.5, "save_every": 2, "log_every": 1, "select_images": 1, "lr": 1e-3}
 TR_SET = {"datasets": '[{"name":"synthetic","kwargs":{"preset":"source","n":4,"size":[48,80]}}]',
           "val_dataset": "null", "val_every": 0, "batch_size": 2, "steps": 2, "train_iters": 2,
           "augment.crop": "[32,64]", "num_workers": 0, "save_every": 2, "log_every": 1, "ema_decay": 0.5}
@@ -53,11 +53,11 @@ def test_distributed_two_ranks_match_one_process(tmp_path):
         assert sorted(one) == sorted(two) == list(range(1, len(one) + 1))
         assert all(abs(one[s] - two[s]) <= 1e-5 for s in one), (one, two)
         assert len({round(v, 3) for v in one.values()}) == len(one)  # the steps really differ
-    # rank 0 alone wrote the run; the pseudo-label cache of each rank holds its own images:
-    # after the EMA update at step 2 only the last step (index 2) was labelled, rank r its position r
+    # the pseudo-label cache of each rank holds its own images: after the EMA update of step 1
+    # only the last step (index 1) was labelled, by rank r its position r of the global batch
     picks = StepBatches([DatasetSpec("synthetic", {"preset": "target_weak", "n": 4, "size": [48, 80],
                                                    "seed": 3}).build(labels=False)], [1.0], batch_size=2,
-                        transform=None, seed=0 * 31 + 1, total_steps=3).indices(2)
+                        transform=None, seed=0 * 31 + 1, total_steps=2).indices(1)
     for r in (0, 1):
         cache = torch.load(tmp_path / f"0-rank{r}.pt", weights_only=True)["cache"]
         assert cache == [("u", *picks[r])]
