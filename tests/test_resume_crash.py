@@ -135,3 +135,25 @@ def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
     assert check_resume_config(tmp_path, {**cfg, "max_nonfinite_in_a_row": 3}) == old  # may change
     with pytest.raises(ConfigError, match=r"amp \('<absent>' saved, 'bf16' now\)"):
         check_resume_config(tmp_path, to_dict(replace(SelfTrainConfig(init="x"), {"amp": "bf16"})))
+
+
+def test_resume_of_a_state_saved_before_it_held_the_weights(tmp_path, reference, capsys):
+    """Trainer states of older runs (no weights, selector or counters inside) resume from the
+    exported student.safetensors and best_student.json as before, to the same numbers."""
+    from cststereo.config import from_dict
+    from cststereo.engine.selftrain import SelfTrainConfig, selftrain
+
+    assert main([*ARGS, "--out", str(tmp_path / "cfg"), "--print-config"]) == 0
+    cfg = from_dict(SelfTrainConfig, json.loads(capsys.readouterr().out))
+    out = tmp_path / "run"
+    selftrain(cfg, out, progress=False, tensorboard=False, stop_after=2)
+    state = torch.load(out / "trainer_state.pt", weights_only=True)
+    old = {k: v for k, v in state.items() if k not in ("model", "nonfinite")}
+    old["extra"] = {"ema": state["extra"]["ema"]}
+    torch.save(old, out / "trainer_state.pt")
+    (out / "trainer_state.prev.pt").unlink()
+    assert main([*ARGS[:1], "--out", str(out), "--resume", "--no-progress", "--threads", "1"]) == 0
+    losses, (student, teacher) = reference
+    assert _losses(out) == losses
+    got_s, got_t = _weights(out)
+    assert _same(got_s, student) and _same(got_t, teacher)
