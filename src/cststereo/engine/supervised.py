@@ -171,17 +171,16 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, progre
     (``dist_backend``: auto, nccl or gloo); rank 0 alone logs, validates and writes files.
     Returns the final checkpoint path.
     """
-    from cststereo.models import save_checkpoint
-
-    out = Path(out_dir)
     dist, device = init_distributed(cfg.device, dist_backend)
     try:
-        return _train(cfg, out, dist, device, resume, progress, tensorboard, stop_after, save_checkpoint)
+        return _train(cfg, Path(out_dir), dist, device, resume, progress, tensorboard, stop_after)
     finally:
         dist.close()
 
 
-def _train(cfg, out, dist, device, resume, progress, tensorboard, stop_after, save_checkpoint) -> Path:
+def _train(cfg, out, dist, device, resume, progress, tensorboard, stop_after) -> Path:
+    from cststereo.models import save_checkpoint
+
     torch.manual_seed(cfg.seed)
     if not cfg.datasets:
         raise ConfigError("TrainConfig.datasets is empty: name at least one dataset to train on")
