@@ -137,7 +137,9 @@ class Trainer:
         loss, logs = self.step_fn(step)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()  # on every rank, finite or not: DDP reduces the gradients here
-        loss_value = float(self.dist.mean_logs({"loss": float(loss.detach())})["loss"])
+        # one all-reduce for every logged value; "loss" becomes the loss of the global batch
+        logs = self.dist.mean_logs({**{k: float(v) for k, v in logs.items()}, "loss": float(loss.detach())})
+        loss_value = logs["loss"]
         params = [p for p in self.module.parameters() if p.grad is not None]
         if self.grad_clip:
             norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
@@ -154,8 +156,6 @@ class Trainer:
         with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()" after a skip
             warnings.simplefilter("ignore", UserWarning)
             self.scheduler.step()
-        logs = self.dist.mean_logs({k: float(v) for k, v in logs.items()})
-        logs["loss"] = loss_value
         logs["lr"] = float(self.scheduler.get_last_lr()[0])
         logs["step_time"] = time.perf_counter() - t0
         logs["skipped"] = 0.0 if finite else 1.0
