@@ -281,7 +281,7 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     if state is not None and "model" not in state:  # a state saved before it held the weights
         student.load_state_dict(load_checkpoint(out / "student.safetensors").state_dict())
     teacher = EMATeacher(student, decay=cfg.ema_decay, every=cfg.ema_every)  # never DDP-wrapped
-    opt, sched = cfg.optimizer(student.parameters(), cfg.steps)
+    opt, sched = cfg.build_optimizer(student.parameters(), cfg.steps)
     wrapped = dist.wrap(student, device)
     step_fn = SelfTrainStep(wrapped, teacher, unl, lab, cfg, device, dist)
     selector = _Selector(cfg, unl, out, resume and dist.is_main, device)
