@@ -64,31 +64,39 @@ class StereoModel(nn.Module):
 
     # ------------------------------------------------------------------ public API
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int | None = None,
-                disp_init: torch.Tensor | None = None) -> StereoOutput:
+                disp_init: torch.Tensor | None = None, upsample_iters: int | None = None) -> StereoOutput:
         """Predict the disparity of the left image.
 
         left, right: B,3,H,W float, RGB 0..255, any H, W >= ``min_size``.
         iters: update iterations; default ``train_iters`` in train mode, ``eval_iters`` in eval.
         disp_init: optional B,1,h,w POSITIVE low-resolution disparity (in low-res pixels) on the
             padded grid (h = padded H / factor), used to initialise the iterations.
+        upsample_iters: how many of the LAST iterations to bring to full resolution (None: all).
+            ``1`` gives ``disp_iters == [disp]`` and skips the per-iteration upsampling of the
+            others (for callers that need only the final prediction); ``disp`` is unchanged.
         Returns StereoOutput with disp B,1,H,W (px, positive), disp_iters (one B,1,H,W per
-        iteration, last == disp) and model-specific ``aux`` (see the subclass).
+        upsampled iteration, oldest first, last == disp) and model-specific ``aux`` (see the subclass).
         """
         self.check_inputs(left, right)
         if iters is None:
             iters = self.train_iters if self.training else self.eval_iters
         if int(iters) < 1:
             raise InputError(f"iters must be >= 1, got {iters}")
+        keep = int(iters) if upsample_iters is None else int(upsample_iters)
+        if not 1 <= keep <= int(iters):
+            raise InputError(f"upsample_iters must be in 1..iters ({iters}) or None, got {upsample_iters}")
         pad = centred_padding(left.shape[-2], left.shape[-1], self.divisor)
         disp_iters, aux = self.forward_padded(pad_images(left, pad), pad_images(right, pad),
-                                              iters=int(iters), disp_init=disp_init)
+                                              iters=int(iters), disp_init=disp_init, upsample_iters=keep)
         disp_iters = [unpad(d, pad) for d in disp_iters]  # each B,1,H,W
         aux["pad"] = pad
         return StereoOutput(disp=disp_iters[-1], disp_iters=disp_iters, aux=aux)
 
     def forward_padded(self, left: torch.Tensor, right: torch.Tensor, *, iters: int,
-                       disp_init: torch.Tensor | None) -> tuple[list[torch.Tensor], dict[str, Any]]:
-        """Subclass hook: padded B,3,H',W' pair -> (list of B,1,H',W' positive disparities, aux)."""
+                       disp_init: torch.Tensor | None, upsample_iters: int
+                       ) -> tuple[list[torch.Tensor], dict[str, Any]]:
+        """Subclass hook: padded B,3,H',W' pair -> (list of B,1,H',W' positive disparities of the
+        last ``upsample_iters`` iterations, aux)."""
         raise NotImplementedError
 
     def check_inputs(self, left: Any, right: Any) -> None:

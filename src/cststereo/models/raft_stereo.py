@@ -131,7 +131,8 @@ class RAFTStereo(StereoModel):
 
     # ------------------------------------------------------------------ iterations
     def forward_padded(self, left: torch.Tensor, right: torch.Tensor, *, iters: int,
-                       disp_init: torch.Tensor | None) -> tuple[list[torch.Tensor], dict[str, Any]]:
+                       disp_init: torch.Tensor | None, upsample_iters: int | None = None
+                       ) -> tuple[list[torch.Tensor], dict[str, Any]]:
         image1 = 2 * (left / 255.0) - 1.0  # B,3,H,W in [-1, 1]
         image2 = 2 * (right / 255.0) - 1.0
         net, inp, fmap1, fmap2 = self.encode(image1, image2)
@@ -143,7 +144,8 @@ class RAFTStereo(StereoModel):
         if disp_init is not None:
             coords1 = coords1 - self._check_init(disp_init, b, h, w)
         flow_iters, up_iters = [], []
-        for _ in range(iters):
+        first_up = iters - (iters if upsample_iters is None else upsample_iters)
+        for it in range(iters):
             coords1 = coords1.detach()
             corr = corr_fn(coords1)  # B,L*(2r+1),h,w
             flow = coords1 - coords0  # B,1,h,w, negative disparity
@@ -151,11 +153,12 @@ class RAFTStereo(StereoModel):
                 net = self.update_block.update_coarse(net, inp, iter32=True, iter16=False)
             if self.slow_fast_gru and self.n_gru_layers >= 2:
                 net = self.update_block.update_coarse(net, inp, iter32=self.n_gru_layers == 3, iter16=True)
-            net, mask, delta = self.update_block(net, inp, corr, flow)
+            net, mask, delta = self.update_block(net, inp, corr, flow, with_mask=it >= first_up)
             coords1 = coords1 + delta
             flow = coords1 - coords0
             flow_iters.append(-flow)
-            up_iters.append(-convex_upsample(flow, mask, self.factor))
+            if mask is not None:  # iterations before the last ``upsample_iters`` skip the mask head too
+                up_iters.append(-convex_upsample(flow, mask, self.factor))
         aux = {"disp_lowres_iters": flow_iters, "factor": self.factor, "fmap1": fmap1, "fmap2": fmap2,
                "corr_scale": float(fmap1.shape[1]) ** -0.5}
         return up_iters, aux

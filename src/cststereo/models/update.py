@@ -111,8 +111,10 @@ class BasicMultiUpdateBlock(nn.Module):
         return net
 
     def forward(self, net: list[torch.Tensor], inp: list[list[torch.Tensor]], corr: torch.Tensor,
-                flow: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
-        """One full update. Returns (hidden states, mask B,9f^2,h,w (x0.25), delta flow B,1,h,w)."""
+                flow: torch.Tensor, with_mask: bool = True
+                ) -> tuple[list[torch.Tensor], torch.Tensor | None, torch.Tensor]:
+        """One full update. Returns (hidden states, mask B,9f^2,h,w (x0.25) or None when not
+        ``with_mask``, delta flow B,1,h,w)."""
         n = self.n_gru_layers
         net = self.update_coarse(net, inp, iter32=n == 3, iter16=n >= 2)
         motion = self.encoder(flow, corr)
@@ -121,7 +123,7 @@ class BasicMultiUpdateBlock(nn.Module):
         else:
             net[0] = self.gru08(net[0], *inp[0], motion)
         delta = self.flow_head(net[0])
-        return net, self.upsampling_mask(net[0]), delta
+        return net, self.upsampling_mask(net[0]) if with_mask else None, delta
 
     def upsampling_mask(self, h: torch.Tensor) -> torch.Tensor:
         """0.25 * mask(h), B,9f^2,h,w (the authors' gradient-balancing scale).

@@ -73,20 +73,34 @@ def ipcf_index_range(n: int) -> range:
     return range(math.ceil(n / 2), n)
 
 
-def ipcf(iters: Sequence[torch.Tensor], eps: float = 10.0, tau: float = 0.5
+def ipcf_delta(iters: Sequence[torch.Tensor], n: int | None = None) -> torch.Tensor:
+    """IPCF's statistic: delta = mean over k = ceil(n/2)..n-1 (1-based) of ``|P^{k+1} - P^k|``.
+
+    iters: P^1..P^n, each B,1,H,W; or, when the total ``n`` is given, only the last m of them
+    (P^{n-m+1}..P^n, m >= n - ceil(n/2) + 1: the iterations the average reads). Returns B,1,H,W.
+    """
+    stack = _check_maps("ipcf iters", iters, min_len=2)  # N,B,1,H,W
+    n = stack.shape[0] if n is None else int(n)
+    ks = ipcf_index_range(n)
+    first = n - stack.shape[0]  # 0-based index of stack[0] within P^1..P^n
+    if first < 0 or ks.start - 1 < first:
+        raise InputError(f"ipcf: {stack.shape[0]} trailing iterations of n={n} do not cover "
+                         f"P^{ks.start}..P^{n}")
+    a = ks.start - first  # 1-based P^{k+1} - P^k is 0-based stack[k - first] - stack[k - 1 - first]
+    diffs = (stack[a:a + len(ks)] - stack[a - 1:a - 1 + len(ks)]).abs()  # len(ks),B,1,H,W
+    return diffs.mean(dim=0)  # B,1,H,W
+
+
+def ipcf(iters: Sequence[torch.Tensor], eps: float = 10.0, tau: float = 0.5, n: int | None = None
          ) -> tuple[torch.Tensor, torch.Tensor]:
     """Iterative prediction consistency filter.
 
-    iters: the n >= 2 full-resolution predictions P^1..P^n of one pass, each B,1,H,W.
-    delta = mean over k = ceil(n/2)..n-1 (1-based) of ``|P^{k+1} - P^k|`` (method.md 3, which
-    replaces Eq. 3's out-of-range k = n); ``w_ic = soft_weight(delta, eps, tau)``.
-    Returns ``(w_ic, delta)``.
+    iters: the n >= 2 full-resolution predictions P^1..P^n of one pass, each B,1,H,W (or their
+    tail with ``n`` given, see :func:`ipcf_delta`). delta = mean over k = ceil(n/2)..n-1 (1-based)
+    of ``|P^{k+1} - P^k|`` (method.md 3, which replaces Eq. 3's out-of-range k = n);
+    ``w_ic = soft_weight(delta, eps, tau)``. Returns ``(w_ic, delta)``.
     """
-    stack = _check_maps("ipcf iters", iters, min_len=2)  # N,B,1,H,W
-    ks = ipcf_index_range(stack.shape[0])
-    # 1-based P^{k+1} - P^k is 0-based stack[k] - stack[k-1]
-    diffs = (stack[ks.start:ks.stop] - stack[ks.start - 1:ks.stop - 1]).abs()  # len(ks),B,1,H,W
-    delta = diffs.mean(dim=0)  # B,1,H,W
+    delta = ipcf_delta(iters, n)
     return soft_weight(delta, eps, tau), delta
 
 

@@ -33,6 +33,14 @@ class FilterConfig:
         ``dde_percentile`` % most confident pixels of each image, in both modes).
     dde_interp / dde_upsample: see :func:`cststereo.selftrain.filters.dde_from_features`.
     compute_all: also compute the maps the chosen filter does not need (for diagnostics).
+    upsample: ``needed`` (default) brings to full resolution only what the filters read (the final
+        prediction of every pass, plus P^ceil(n/2)..P^n of the scale-1 pass for IPCF), ``all`` every
+        iteration of every pass (the reference path; same numbers, slower). Only models derived from
+        :class:`~cststereo.models.base.StereoModel` can skip; others always return every iteration.
+    ipcf_res: ``full`` (the paper: IPCF on the full-resolution iterations) or ``low``: the
+        differences of the low-resolution iterations (``aux["disp_lowres_iters"]``, x factor), averaged
+        over the same k, then bilinearly upsampled; only the final prediction is upsampled. A
+        different (cheaper) map, see docs/method.md section 12.
     norm: ``px`` compares sigma (px^2) and delta (px) with tau_rc / tau_ic as they are (the paper);
         ``disparity`` makes both scale-aware: sigma * (ref_disp / d)^2 and delta * ref_disp / d with
         d = max(P^O, min_disp), i.e. eps/tau are the paper's values at a disparity of ``ref_disp`` px
@@ -55,6 +63,8 @@ class FilterConfig:
     dde_interp: Literal["round", "linear"] = "round"
     dde_upsample: Literal["nearest", "bilinear"] = "nearest"
     compute_all: bool = False
+    upsample: Literal["needed", "all"] = "needed"
+    ipcf_res: Literal["full", "low"] = "full"
     norm: Literal["px", "disparity"] = "disparity"
     ref_disp: float = 40.0
     min_disp: float = 2.0
@@ -74,6 +84,9 @@ class FilterConfig:
             raise ConfigError(f"iters must be >= 2 for IPCF (or None), got {self.iters}")
         if not 0.0 < self.dde_percentile <= 100.0:
             raise ConfigError(f"dde_percentile must be in (0, 100], got {self.dde_percentile}")
+        if self.upsample not in ("needed", "all") or self.ipcf_res not in ("full", "low"):
+            raise ConfigError(f"upsample must be 'needed' or 'all' and ipcf_res 'full' or 'low', "
+                              f"got {self.upsample!r}, {self.ipcf_res!r}")
         if self.mode not in filters.MODES or self.filter not in filters.FILTERS:
             raise ConfigError(f"mode must be one of {filters.MODES} and filter one of {filters.FILTERS}")
 
@@ -88,7 +101,9 @@ class TeacherOutput:
     """Pseudo-labels of one batch; every tensor is B,1,H,W float32, detached.
 
     disp: P^O (the scale-1 pass); preds_by_scale: back-resized predictions in original px;
-    iters: P^1..P^n of the scale-1 pass; w_rc/sigma and w_soft = w_rc * w_ic are None when
+    iters: the last full-resolution iterations of the scale-1 pass, P^(n-m+1)..P^n (all n with
+    ``upsample="all"`` or a model that cannot skip; P^ceil(n/2)..P^n, what IPCF reads, by default;
+    only P^n with ``ipcf_res="low"``); n_iters: n; w_rc/sigma and w_soft = w_rc * w_ic are None when
     MRPCF was not computed; weight: the training weight for ``cfg.mode``/``cfg.filter``;
     extras: ``disp_right``, ``lrc_diff``, ``w_lrc``, ``dde_conf``, ``w_dde`` when computed,
     ``cap_exceed_frac`` (float) for models with a ``max_disp``.
@@ -104,6 +119,7 @@ class TeacherOutput:
     delta: torch.Tensor
     extras: dict[str, Any] = field(default_factory=dict)
     weight: torch.Tensor | None = None
+    n_iters: int | None = None
 
     def stats(self) -> dict[str, float]:
         """Per-batch pseudo-label statistics (method.md 8): means and kept fractions."""
@@ -120,17 +136,31 @@ class TeacherOutput:
         return out
 
 
+INFERENCE_MODE = True  # teacher passes under torch.inference_mode (False: no_grad; same numbers)
+
+
 @contextlib.contextmanager
 def teacher_mode(model: nn.Module, device_type: str = "cpu") -> Iterator[None]:
-    """Eval mode + no grad + no autocast; restores every submodule's training flag on exit."""
+    """Eval mode + no grad (``torch.inference_mode``) + no autocast; restores every submodule's
+    training flag on exit. Tensors made inside are inference tensors: :func:`teacher_pass` and
+    the other public helpers return ordinary tensors (see :func:`_plain`)."""
     modes = [(m, m.training) for m in model.modules()]
     model.eval()
+    grad_off = torch.inference_mode() if INFERENCE_MODE else torch.no_grad()
     try:
-        with torch.no_grad(), torch.autocast(device_type=device_type, enabled=False):
+        with grad_off, torch.autocast(device_type=device_type, enabled=False):
             yield
     finally:
         for m, was_training in modes:
             m.training = was_training
+
+
+def _plain(t):
+    """An inference tensor as an ordinary one (a copy), so that callers may modify it in place or
+    save it for backward; anything else unchanged."""
+    if isinstance(t, torch.Tensor) and t.is_inference():
+        return t.clone()
+    return t
 
 
 def normalised_stats(sigma: torch.Tensor | None, delta: torch.Tensor, disp: torch.Tensor,
@@ -159,25 +189,40 @@ def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
     return max(1, round(height * scale)), max(1, round(width * scale))
 
 
-def _run(model: nn.Module, left: torch.Tensor, right: torch.Tensor, iters: int | None) -> StereoOutput:
-    out = model(left.float(), right.float(), iters=iters)
+def _can_skip_upsampling(model: nn.Module) -> bool:
+    from cststereo.models.base import StereoModel
+
+    return isinstance(model, StereoModel)
+
+
+def _run(model: nn.Module, left: torch.Tensor, right: torch.Tensor, iters: int | None,
+         keep: int | None = None) -> StereoOutput:
+    """One eval pass; ``keep``: upsample only the last ``keep`` iterations (None: all)."""
+    if keep is not None and _can_skip_upsampling(model):
+        n = iters or model.eval_iters
+        out = model(left.float(), right.float(), iters=iters, upsample_iters=min(keep, n))
+    else:
+        out = model(left.float(), right.float(), iters=iters)
     check_shape("model output disp", out.disp, (left.shape[0], 1, left.shape[-2], left.shape[-1]))
     return out
 
 
 def _predict_at_scale(model: nn.Module, left: torch.Tensor, right: torch.Tensor, scale: float,
-                      iters: int | None) -> tuple[torch.Tensor, StereoOutput]:
-    """Disparity of the pass at ``scale``, resized back to H,W in original px (B,1,H,W)."""
+                      iters: int | None, keep: int | None = 1) -> tuple[torch.Tensor, StereoOutput]:
+    """Disparity of the pass at ``scale``, resized back to H,W in original px (B,1,H,W).
+
+    keep: full-resolution iterations the caller needs (None: all; the final one is always there).
+    """
     height, width = left.shape[-2:]
     if scale == 1.0:
-        out = _run(model, left, right, iters)
+        out = _run(model, left, right, iters, keep)
         return out.disp.float(), out
     size = scaled_size(height, width, scale)
     min_size = int(getattr(model, "min_size", 1))
     if min(size) < min_size:
         raise InputError(f"teacher pass at scale {scale}: {size[0]}x{size[1]} is below the model's minimum "
                          f"{min_size}x{min_size}; use larger images or change `scales`")
-    out = _run(model, resize_image(left.float(), size), resize_image(right.float(), size), iters)
+    out = _run(model, resize_image(left.float(), size), resize_image(right.float(), size), iters, keep)
     # disparity is horizontal: rescale by the width ratio actually applied (= 1/s when W*s is whole)
     back = F.interpolate(out.disp.float(), size=(height, width), mode="bilinear", align_corners=False)
     return back * (width / size[1]), out
@@ -193,7 +238,8 @@ def multiscale_predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor
     """
     _check_pair(left, right)
     with teacher_mode(model, left.device.type):
-        return [_predict_at_scale(model, left, right, s, iters)[0] for s in scales]
+        preds = [_predict_at_scale(model, left, right, s, iters, keep=1)[0] for s in scales]
+    return [_plain(p) for p in preds]
 
 
 def predict_right(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
@@ -201,7 +247,7 @@ def predict_right(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
     """Positive disparity of the RIGHT view, B,1,H,W: mirror both images, swap, predict, mirror back."""
     _check_pair(left, right)
     with teacher_mode(model, left.device.type):
-        out = _run(model, right.flip(-1), left.flip(-1), iters)
+        out = _run(model, right.flip(-1), left.flip(-1), iters, keep=1)
     return out.disp.float().flip(-1)
 
 
@@ -248,6 +294,35 @@ def _cap_exceed_frac(model: nn.Module, disp: torch.Tensor, scales: Sequence[floa
     return float((disp * max(scales) >= cap).float().mean())
 
 
+def ipcf_keep(n: int, cfg: FilterConfig) -> int | None:
+    """Full-resolution iterations of the scale-1 pass the teacher needs (None: all of them)."""
+    if cfg.upsample == "all":
+        return None
+    if cfg.ipcf_res == "low":
+        return 1
+    return n - filters.ipcf_index_range(n).start + 1
+
+
+def lowres_ipcf_delta(out: StereoOutput) -> torch.Tensor:
+    """IPCF's delta from the low-resolution iterations, upsampled to the output's H,W (B,1,H,W px).
+
+    mean over k = ceil(n/2)..n-1 (n = number of iterations) of ``|p^{k+1} - p^k| * factor`` on the padded low-res grid
+    (``aux["disp_lowres_iters"]``), bilinearly upsampled by ``factor`` and unpadded.
+    """
+    aux = out.aux
+    if not aux.get("disp_lowres_iters") or "factor" not in aux:
+        raise InputError("ipcf_res=low needs aux['disp_lowres_iters'] and aux['factor'] from the model; "
+                         "this model does not expose them; use ipcf_res=full")
+    factor = int(aux["factor"])
+    low = filters.ipcf_delta([d.float() for d in aux["disp_lowres_iters"]]) * factor  # B,1,h,w
+    from cststereo.models.base import unpad
+
+    pad = tuple(int(p) for p in aux.get("pad", (0, 0, 0, 0)))
+    up = unpad(F.interpolate(low, scale_factor=factor, mode="bilinear", align_corners=False), pad)
+    check_shape("low-res IPCF map", up, tuple(out.disp.shape))
+    return up
+
+
 def teacher_pass(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
                  cfg: FilterConfig = FilterConfig()) -> TeacherOutput:
     """All teacher work for one unlabelled batch: P^O, its iterations, the filter maps, the weight.
@@ -259,19 +334,33 @@ def teacher_pass(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
     _check_pair(left, right)
     scales = cfg.scales if cfg.needs("rc") else (1.0,)
     extras: dict[str, Any] = {}
+    n = int(cfg.iters or getattr(model, "eval_iters", 0) or 0)
+    keep_o = ipcf_keep(n, cfg) if n >= 2 else None
+    keep_other = None if cfg.upsample == "all" else 1
     with teacher_mode(model, left.device.type):
         preds: dict[float, torch.Tensor] = {}
         for s in scales:
-            preds[s], out = _predict_at_scale(model, left, right, s, cfg.iters)
+            preds[s], out = _predict_at_scale(model, left, right, s, cfg.iters,
+                                              keep=keep_o if s == 1.0 else keep_other)
             if s == 1.0:
                 out_o = out
         iters = [d.float() for d in out_o.disp_iters]
+        n = len(out_o.aux.get("disp_lowres_iters") or iters)  # iters may hold only the last ones
+        delta_low = lowres_ipcf_delta(out_o) if cfg.ipcf_res == "low" else None
         if cfg.needs("lrc"):
             extras["disp_right"] = predict_right(model, left, right, cfg.iters)
         if cfg.needs("dde") and (cfg.filter == "dde" or _has_features(out_o)):
             extras["dde_conf"] = dde_from_output(out_o, cfg.dde_interp, cfg.dde_upsample)
+    preds = {s: _plain(p) for s, p in preds.items()}
+    iters = [_plain(d) for d in iters]
+    extras = {k: _plain(v) for k, v in extras.items()}
+    delta_low = _plain(delta_low)
     disp = preds[1.0]
-    w_ic, delta = filters.ipcf(iters, eps=cfg.eps_ic, tau=cfg.tau_ic)
+    if delta_low is None:
+        w_ic, delta = filters.ipcf(iters, eps=cfg.eps_ic, tau=cfg.tau_ic, n=n)
+    else:
+        delta = delta_low
+        w_ic = filters.soft_weight(delta, cfg.eps_ic, cfg.tau_ic)
     w_rc = sigma = w_soft = None
     if cfg.needs("rc"):
         w_rc, sigma = filters.mrpcf(list(preds.values()), eps=cfg.eps_rc, tau=cfg.tau_rc)
@@ -294,4 +383,4 @@ def teacher_pass(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
     weight = filters.combine(cfg.mode, cfg.filter, w_rc=w_rc, w_ic=w_ic, w_lrc=extras.get("w_lrc"),
                              w_dde=extras.get("w_dde"), like=disp)
     return TeacherOutput(disp=disp, preds_by_scale=preds, iters=iters, w_rc=w_rc, w_ic=w_ic,
-                         w_soft=w_soft, sigma=sigma, delta=delta, extras=extras, weight=weight)
+                         w_soft=w_soft, sigma=sigma, delta=delta, extras=extras, weight=weight, n_iters=n)
