@@ -11,12 +11,17 @@ their shared ``conv2`` with 128 outputs; nothing else changes.
 
 Phases, timed in interleaved repetitions (order alternating) in this process:
 * ``forward``: eval mode, no grad; theirs with ``test_mode=True`` (upsamples the last iteration
-  only), ours as always (every iteration upsampled, since ``disp_iters`` is part of our output);
+  only), ours with ``upsample_iters=1`` (the same work: only the final prediction upsampled) and,
+  as a third row, ours with every iteration upsampled (``disp_iters`` complete, the default);
 * ``train``: train mode, forward + backward of an L1 loss over every iteration's prediction.
 Peak memory: each (model, phase) runs in a fresh subprocess: once model and inputs exist the peak
 resident set size is reset (Linux /proc/self/clear_refs) and the peak of one step above the
 resident size before it is reported (the memory the step itself takes from the system).
 Prints medians, the ratio ours/theirs (< 1 means ours is faster) and the memory figures.
+
+Opt-in levers for ours: ``--channels-last`` (weights and inputs in channels_last memory format;
+within 1e-4 of the parity fixture, tests/test_models.py) and ``--compile`` (``torch.compile`` of
+our model; the compile time of each phase is printed, it is paid once per input shape).
 """
 from __future__ import annotations
 
@@ -112,11 +117,14 @@ def make_inputs(batch: int, h: int, w: int):
 
 
 def step(which: str, model: nn.Module, phase: str, left, right, target, iters: int) -> None:
-    """One forward (or forward + backward) of ``model`` (``which`` = ours | theirs)."""
+    """One forward (or forward + backward) of ``model`` (``which`` = ours | ours_all_iters | theirs)."""
     if phase == "forward":
         model.eval()
         with torch.no_grad():
-            model(left, right, iters=iters, test_mode=True) if which == "theirs" else model(left, right, iters=iters)
+            if which == "theirs":
+                model(left, right, iters=iters, test_mode=True)
+            else:
+                model(left, right, iters=iters, upsample_iters=None if which == "ours_all_iters" else 1)
         return
     model.train()
     preds = model(left, right, iters=iters)
@@ -127,14 +135,16 @@ def step(which: str, model: nn.Module, phase: str, left, right, target, iters: i
 
 
 def time_interleaved(models: dict, phase: str, inputs, iters: int, reps: int) -> dict[str, list[float]]:
+    """inputs: (theirs' inputs, ours' inputs) (they differ in memory format with --channels-last)."""
     times = {k: [] for k in models}
+    pick = lambda which: inputs[0] if which == "theirs" else inputs[1]  # noqa: E731
     for which, model in models.items():  # warm-up
-        step(which, model, phase, *inputs, iters)
+        step(which, model, phase, *pick(which), iters)
     for rep in range(reps):
         order = list(models) if rep % 2 == 0 else list(models)[::-1]
         for which in order:
             t0 = time.perf_counter()
-            step(which, models[which], phase, *inputs, iters)
+            step(which, models[which], phase, *pick(which), iters)
             times[which].append(time.perf_counter() - t0)
     return times
 
@@ -198,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--corr", choices=["reg", "alt"], default="reg")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    parser.add_argument("--channels-last", action="store_true", help="ours in channels_last memory format")
+    parser.add_argument("--compile", action="store_true", help="torch.compile ours (compile time reported)")
     parser.add_argument("--child", choices=["ours", "theirs"], help=argparse.SUPPRESS)
     parser.add_argument("--phase", choices=["forward", "train"], help=argparse.SUPPRESS)
     opts = parser.parse_args(argv)
@@ -208,18 +220,37 @@ def main(argv: list[str] | None = None) -> int:
     theirs, ours = build_pair(opts.ref, opts.config, opts.corr)
     h, w = opts.size
     inputs = make_inputs(opts.batch, h, w)
+    ours_inputs = inputs
+    if opts.channels_last:
+        ours = ours.to(memory_format=torch.channels_last)
+        ours_inputs = tuple(t.contiguous(memory_format=torch.channels_last) for t in inputs)
     print(f"config {opts.config}, batch {opts.batch}, {h}x{w}, {opts.iters} iterations, corr {opts.corr}, "
           f"{opts.threads} thread(s), {opts.reps} interleaved reps, torch {torch.__version__}, "
           f"{ours.num_parameters() / 1e6:.2f} M parameters")
     theirs.eval(), ours.eval()
     with torch.no_grad():
-        diff = (ours(*inputs[:2], iters=opts.iters).disp + theirs(*inputs[:2], iters=opts.iters, test_mode=True)[1])
-    print(f"same weights and input: max |disp ours - (-flow theirs)| = {float(diff.abs().max()):.2e} px")
+        diff = (ours(*ours_inputs[:2], iters=opts.iters).disp
+                + theirs(*inputs[:2], iters=opts.iters, test_mode=True)[1])
+    print(f"same weights and input: max |disp ours - (-flow theirs)| = {float(diff.abs().max()):.2e} px"
+          f"{' (channels_last)' if opts.channels_last else ''}")
+    run_ours = ours
+    if opts.compile:
+        run_ours = torch.compile(ours)
     for phase in ("forward", "train"):
-        times = time_interleaved({"ours": ours, "theirs": theirs}, phase, inputs, opts.iters, opts.reps)
+        if opts.compile:
+            t0 = time.perf_counter()
+            step("ours", run_ours, phase, *ours_inputs, opts.iters)
+            print(f"{phase:8s} torch.compile: first call (compile + run) {time.perf_counter() - t0:.1f} s")
+        models = {"ours": run_ours, "theirs": theirs}
+        if phase == "forward":
+            models["ours_all_iters"] = run_ours
+        times = time_interleaved(models, phase, (inputs, ours_inputs), opts.iters, opts.reps)
         med = {k: statistics.median(v) for k, v in times.items()}
         line = (f"{phase:8s} ours {med['ours']:.3f} s  theirs {med['theirs']:.3f} s  "
                 f"ratio ours/theirs {med['ours'] / med['theirs']:.3f}")
+        if "ours_all_iters" in med:
+            line += (f"  (ours with every iteration upsampled {med['ours_all_iters']:.3f} s, "
+                     f"ratio {med['ours_all_iters'] / med['theirs']:.3f})")
         if not opts.no_memory:
             mem = {k: peak_memory(opts, k, phase) for k in ("ours", "theirs")}
             line += f"  peak RSS growth ours {mem['ours']:.0f} MiB  theirs {mem['theirs']:.0f} MiB"

@@ -9,7 +9,8 @@ teacher on the student's crops instead (``teacher_input="crop"``, the paper's Al
 where no cache is possible.
 
     python benchmarks/selftrain_speed.py --threads 2 --reps 6
-Targets (issue 4): CST / supervised <= 2.5 with the cache off, <= 1.3 with it on (<= 64 images).
+Targets: CST / supervised <= 2.5 with the cache off, <= 1.3 with it on (<= 64 images, issue 4),
+<= 2.0 with the teacher on the crops (issue 12).
 """
 from __future__ import annotations
 
@@ -31,6 +32,44 @@ class InMemory(torch.utils.data.Dataset):
         return self.samples[i]
 
 
+def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[int, int], images: int,
+                ema_every: int, variants=("cst_cache_off", "cst_cache_on", "cst_crop_teacher"), filters=None):
+    """(step functions by name, the optimizer, the unlabelled set) sharing one student model.
+
+    Names: supervised, cst_cache_off, cst_cache_on, cst_crop_teacher (``variants`` picks the CST
+    ones); ``filters``: the teacher's FilterConfig (default: the package default).
+    """
+    from cststereo.data.synthetic import SyntheticStereo
+    from cststereo.engine.batches import StepBatches
+    from cststereo.engine.selftrain import SelfTrainConfig, SelfTrainStep
+    from cststereo.engine.supervised import AugmentConfig, TrainConfig, build_transform, supervised_step_fn
+    from cststereo.models import create_model
+    from cststereo.selftrain.ema import EMATeacher
+    from cststereo.selftrain.teacher import FilterConfig
+
+    torch.manual_seed(0)
+    labelled = InMemory([SyntheticStereo("source", n=32, size=size, seed=1)[i] for i in range(32)])
+    unlabelled = InMemory([SyntheticStereo("target_weak", n=images, size=size, seed=2, labels=False)[i]
+                           for i in range(images)])
+    steps = 10_000
+    model = create_model(model_name)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    tcfg = TrainConfig(model=model_name, augment=AugmentConfig(crop=crop, min_log2_scale=0, max_log2_scale=0))
+    sup_batches = StepBatches([labelled], [1.0], batch_size=batch, transform=build_transform(tcfg.augment),
+                              seed=0, total_steps=steps)
+    sup_iter = (sup_batches[s] for s in range(steps))
+    fns = {"supervised": supervised_step_fn(model, sup_iter, tcfg, torch.device("cpu"))}
+    teacher = EMATeacher(model, decay=0.99, every=ema_every)
+    pool = StepBatches([unlabelled], [1.0], batch_size=batch, transform=None, seed=0, total_steps=steps)
+    kinds = {"cst_cache_off": dict(cache=False), "cst_cache_on": dict(cache=True),
+             "cst_crop_teacher": dict(teacher_input="crop")}
+    for name in variants:
+        cfg = SelfTrainConfig(init="-", crop=crop, batch_size=batch, ema_every=ema_every,
+                              filters=filters or FilterConfig(), **kinds[name])
+        fns[name] = SelfTrainStep(model, teacher, pool, None, cfg, torch.device("cpu"))
+    return fns, opt, unlabelled
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="raft_stereo_tiny")
@@ -45,35 +84,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     crop = tuple(int(v) for v in args.crop.split("x"))
     size = tuple(int(v) for v in args.image.split("x"))
-
-    from cststereo.data.synthetic import SyntheticStereo
-    from cststereo.engine.batches import StepBatches
-    from cststereo.engine.selftrain import SelfTrainConfig, SelfTrainStep
-    from cststereo.engine.supervised import AugmentConfig, TrainConfig, build_transform, supervised_step_fn
-    from cststereo.models import create_model
-    from cststereo.selftrain.ema import EMATeacher
-
-    torch.manual_seed(0)
-    labelled = InMemory([SyntheticStereo("source", n=32, size=size, seed=1)[i] for i in range(32)])
-    unlabelled = InMemory([SyntheticStereo("target_weak", n=args.images, size=size, seed=2, labels=False)[i]
-                           for i in range(args.images)])
-    steps = 10_000
-    model = create_model(args.model)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    tcfg = TrainConfig(model=args.model, augment=AugmentConfig(crop=crop, min_log2_scale=0, max_log2_scale=0))
-    sup_batches = StepBatches([labelled], [1.0], batch_size=args.batch, transform=build_transform(tcfg.augment),
-                              seed=0, total_steps=steps)
-    sup_iter = (sup_batches[s] for s in range(steps))
-    sup_fn = supervised_step_fn(model, sup_iter, tcfg, torch.device("cpu"))
-    teacher = EMATeacher(model, decay=0.99, every=args.ema_every)
-    pool = StepBatches([unlabelled], [1.0], batch_size=args.batch, transform=None, seed=0, total_steps=steps)
-    fns = {}
-    for cache in (False, True):
-        cfg = SelfTrainConfig(init="-", crop=crop, batch_size=args.batch, cache=cache, ema_every=args.ema_every)
-        fns[f"cst_cache_{'on' if cache else 'off'}"] = SelfTrainStep(model, teacher, pool, None, cfg, torch.device("cpu"))
-    cfg = SelfTrainConfig(init="-", crop=crop, batch_size=args.batch, teacher_input="crop", ema_every=args.ema_every)
-    fns["cst_crop_teacher"] = SelfTrainStep(model, teacher, pool, None, cfg, torch.device("cpu"))
-    fns = {"supervised": sup_fn, **fns}
+    fns, opt, unlabelled = build_steps(args.model, args.batch, crop, size, args.images, args.ema_every)
 
     def one(fn, step):
         t0 = time.perf_counter()
@@ -107,7 +118,7 @@ def main() -> None:
     print(f"  ratio cst(cache off) / supervised = {med['cst_cache_off'] / med['supervised']:.2f}  (target <= 2.5)")
     print(f"  ratio cst(cache on)  / supervised = {med['cst_cache_on'] / med['supervised']:.2f}  (target <= 1.3)")
     print(f"  ratio cst(teacher on the crops, no cache possible) / supervised = "
-          f"{med['cst_crop_teacher'] / med['supervised']:.2f}")
+          f"{med['cst_crop_teacher'] / med['supervised']:.2f}  (target <= 2.0, issue 12)")
     amortised = med["cst_cache_on"] + t_fill * len(unlabelled) / args.ema_every
     print(f"  teacher pass per full image (cache fill): {t_fill:.3f} s; cache hits/misses (fill included): {on.hits}/{on.misses}")
     print(f"  amortised cache-on step incl. refilling all {len(unlabelled)} images every K={args.ema_every} steps: "

@@ -286,6 +286,19 @@ def test_parity_with_authors(parity, cfg, impl, tmp_path):
     assert float(expect.abs().max()) > 1.0  # the fixture is not trivially zero
 
 
+@pytest.mark.parametrize("cfg", ["default", "realtime"])
+def test_parity_with_speed_levers(parity, cfg, tmp_path):
+    """upsample_iters=1 (final prediction only) and channels_last weights/inputs: still within 1e-4."""
+    meta, ref = parity
+    model = _authors_model(meta, cfg, "reg", tmp_path).to(memory_format=torch.channels_last)
+    cl = [ref[k].contiguous(memory_format=torch.channels_last) for k in ("left", "right")]
+    with torch.no_grad():
+        test = model(*cl, iters=meta["iters"], upsample_iters=1)
+    assert len(test.disp_iters) == 1
+    assert (test.disp - -ref[f"{cfg}.reg.test_up"]).abs().max() < TOL
+    assert (test.aux["disp_lowres_iters"][-1] - -ref[f"{cfg}.reg.test_lowres"]).abs().max() < TOL
+
+
 def test_parity_odd_size_padding_and_init(parity, tmp_path):
     meta, ref = parity
     rt = _authors_model(meta, "realtime", "reg", tmp_path)

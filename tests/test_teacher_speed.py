@@ -123,3 +123,18 @@ def test_lowres_ipcf_option_on_the_model(tiny):
     assert 0.25 < c < 0.999
     with pytest.raises(ConfigError, match="ipcf_res"):
         FilterConfig(ipcf_res="half")
+
+
+def test_selection_score_unchanged_by_final_only_upsampling(tiny):
+    from types import SimpleNamespace
+
+    from cststereo.selftrain.selection import SelectionConfig, score_prediction, unsupervised_score
+    from cststereo.selftrain.teacher import predict_right
+
+    model, left, right = tiny
+    ds = [SimpleNamespace(left=left[0], right=right[0], name="a")]
+    got = unsupervised_score(model, ds, iters=4)["score"]
+    with torch.no_grad():
+        d_l = model(left, right, iters=4).disp  # every iteration upsampled
+    expect = score_prediction(left, right, d_l, predict_right(model, left, right, 4), SelectionConfig())
+    assert got == pytest.approx(float(expect), abs=1e-5)

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from cststereo.errors import InputError
 from cststereo.selftrain.filters import warp_right_to_left
-from cststereo.selftrain.teacher import _check_pair, predict_right, teacher_mode
+from cststereo.selftrain.teacher import _check_pair, _run, predict_right, teacher_mode
 
 SELECT_MODES = ("unsupervised", "val", "last")
 
@@ -96,7 +96,7 @@ def unsupervised_score(model, dataset, *, indices=None, iters: int | None = None
             sample = dataset[i]
             left = sample.left[None].to(device).float()
             right = sample.right[None].to(device).float()
-            d_l = model(left, right, iters=iters).disp.float()
+            d_l = _run(model, left, right, iters, keep=1).disp.float()  # final prediction only
             d_r = predict_right(model, left, right, iters)
             per_image[sample.name or str(i)] = score_prediction(left, right, d_l, d_r, cfg)
     return {"score": sum(per_image.values()) / len(per_image), "per_image": per_image}
