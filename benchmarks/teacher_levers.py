@@ -3,9 +3,10 @@
 Times :func:`cststereo.selftrain.teacher.teacher_pass` of ``raft_stereo_tiny`` in interleaved
 repetitions (variant order alternating) on (a) one full unlabelled image (the cache-off /
 cache-fill pass) and (b) a batch of crops (the teacher on the crops, the paper's Algorithm 1),
-and prints medians and the ratio to the reference path (``no_grad``, every iteration of every
-scale upsampled: the teacher as it was before issue 12). Also prints, for the exact levers, the
-largest difference of every teacher output from the reference (must be <= 1e-5).
+and prints medians and the ratio to the reference path (every iteration of every scale
+upsampled: the teacher as it was before issue 12). Also prints the largest difference of every
+teacher output from the reference (the exact levers must stay <= 1e-5). ``torch.inference_mode``
+instead of ``no_grad`` was measured at commit 99e59ea: x1.00, not kept (docs/speed.md).
 
     python benchmarks/teacher_levers.py --threads 2 --reps 7
 """
@@ -22,19 +23,17 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import git_commit  # noqa: E402
 
-from cststereo.selftrain import teacher as T  # noqa: E402
 from cststereo.selftrain.teacher import FilterConfig, teacher_pass  # noqa: E402
 
 OUTPUTS = ("disp", "weight", "w_rc", "w_ic", "w_soft", "sigma", "delta")
 
-# name: (FilterConfig overrides, run under inference_mode, exact)
+# name: (FilterConfig overrides, exact)
 VARIANTS = {
-    "reference (no_grad, upsample all)": (dict(upsample="all"), False, True),
-    "+ inference_mode": (dict(upsample="all"), True, True),
-    "+ upsample only what IPCF reads": (dict(), True, True),
-    "+ ipcf_res=low (option)": (dict(ipcf_res="low"), True, False),
-    "+ iters=8 (option)": (dict(iters=8), True, False),
-    "+ iters=6 (option)": (dict(iters=6), True, False),
+    "reference (upsample every iteration)": (dict(upsample="all"), True),
+    "+ upsample only what IPCF reads": (dict(), True),
+    "+ ipcf_res=low (option)": (dict(ipcf_res="low"), False),
+    "+ iters=8 (option)": (dict(iters=8), False),
+    "+ iters=6 (option)": (dict(iters=6), False),
 }
 
 
@@ -65,9 +64,7 @@ def main() -> None:
     inputs = {"full image": full, "crop batch": crops}
 
     def run(name, left, right):
-        over, inference, _ = VARIANTS[name]
-        T.INFERENCE_MODE = inference
-        return teacher_pass(model, left, right, FilterConfig(**over))
+        return teacher_pass(model, left, right, FilterConfig(**VARIANTS[name][0]))
 
     print(f"raft_stereo_tiny-synth, eval_iters {model.eval_iters}, scales 1.5/1/0.75, threads {args.threads}, "
           f"{args.reps} interleaved reps, commit {git_commit()}, torch {torch.__version__}")
@@ -85,10 +82,9 @@ def main() -> None:
         base = med[next(iter(VARIANTS))]
         print(f"{label}: {tuple(left.shape)}")
         for k, v in med.items():
-            exact = VARIANTS[k][2]
+            exact = VARIANTS[k][1]
             print(f"  {k:36s} {v:.3f} s  x{v / base:.2f}  max |out - ref| {diffs[k]:.1e}"
                   f"{'  (exact lever)' if exact else ''}")
-    T.INFERENCE_MODE = True
 
 
 if __name__ == "__main__":

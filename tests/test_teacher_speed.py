@@ -5,7 +5,6 @@ import torch
 from cststereo.errors import ConfigError, InputError
 from cststereo.models import create_model
 from cststereo.selftrain import filters
-from cststereo.selftrain import teacher as T
 from cststereo.selftrain.teacher import FilterConfig, lowres_ipcf_delta, teacher_pass
 from cststereo.types import StereoOutput
 
@@ -65,31 +64,26 @@ def test_ipcf_delta_from_the_tail_equals_the_full_list():
 
 @pytest.mark.parametrize("cfg", [FilterConfig(), FilterConfig(filter="ipcf", iters=5, norm="px"),
                                  FilterConfig(compute_all=True)], ids=["default", "ipcf-5", "compute_all"])
-def test_exact_speed_levers_leave_the_teacher_outputs_unchanged(tiny, cfg, monkeypatch):
-    """inference_mode and upsampling only what the filters read: every output within 1e-5."""
+def test_exact_speed_levers_leave_the_teacher_outputs_unchanged(tiny, cfg):
+    """Upsampling only what the filters read (the default): every output within 1e-5."""
     model, left, right = tiny
-    monkeypatch.setattr(T, "INFERENCE_MODE", False)
     ref = teacher_pass(model, left, right, FilterConfig(**{**cfg.__dict__, "upsample": "all"}))
-    monkeypatch.setattr(T, "INFERENCE_MODE", True)
     fast = teacher_pass(model, left, right, cfg)
     for k in OUTPUTS:
         a, b = getattr(fast, k), getattr(ref, k)
         assert (a is None) == (b is None), k
         if a is not None:
             torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=k)
-            assert not a.is_inference()
     for s in ref.preds_by_scale:
         torch.testing.assert_close(fast.preds_by_scale[s], ref.preds_by_scale[s], atol=1e-5, rtol=0)
     for k in ("disp_right", "lrc_diff", "dde_conf"):
         if k in ref.extras:
             torch.testing.assert_close(fast.extras[k], ref.extras[k], atol=1e-5, rtol=0)
-            assert not fast.extras[k].is_inference()
     n = cfg.iters or model.eval_iters
     assert ref.n_iters == fast.n_iters == n and len(ref.iters) == n
     assert len(fast.iters) == n - filters.ipcf_index_range(n).start + 1  # what IPCF reads
     for a, b in zip(fast.iters, ref.iters[-len(fast.iters):]):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
-    fast.weight.mul_(1.0)  # ordinary tensors: in-place updates and backward are allowed
 
 
 def test_lowres_ipcf_by_hand():

@@ -136,31 +136,20 @@ class TeacherOutput:
         return out
 
 
-INFERENCE_MODE = True  # teacher passes under torch.inference_mode (False: no_grad; same numbers)
-
-
 @contextlib.contextmanager
 def teacher_mode(model: nn.Module, device_type: str = "cpu") -> Iterator[None]:
-    """Eval mode + no grad (``torch.inference_mode``) + no autocast; restores every submodule's
-    training flag on exit. Tensors made inside are inference tensors: :func:`teacher_pass` and
-    the other public helpers return ordinary tensors (see :func:`_plain`)."""
+    """Eval mode + no grad + no autocast; restores every submodule's training flag on exit.
+
+    (``torch.inference_mode`` instead of ``no_grad`` was measured: no faster on CPU, docs/speed.md.)
+    """
     modes = [(m, m.training) for m in model.modules()]
     model.eval()
-    grad_off = torch.inference_mode() if INFERENCE_MODE else torch.no_grad()
     try:
-        with grad_off, torch.autocast(device_type=device_type, enabled=False):
+        with torch.no_grad(), torch.autocast(device_type=device_type, enabled=False):
             yield
     finally:
         for m, was_training in modes:
             m.training = was_training
-
-
-def _plain(t):
-    """An inference tensor as an ordinary one (a copy), so that callers may modify it in place or
-    save it for backward; anything else unchanged."""
-    if isinstance(t, torch.Tensor) and t.is_inference():
-        return t.clone()
-    return t
 
 
 def normalised_stats(sigma: torch.Tensor | None, delta: torch.Tensor, disp: torch.Tensor,
@@ -238,8 +227,7 @@ def multiscale_predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor
     """
     _check_pair(left, right)
     with teacher_mode(model, left.device.type):
-        preds = [_predict_at_scale(model, left, right, s, iters, keep=1)[0] for s in scales]
-    return [_plain(p) for p in preds]
+        return [_predict_at_scale(model, left, right, s, iters, keep=1)[0] for s in scales]
 
 
 def predict_right(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
@@ -351,10 +339,6 @@ def teacher_pass(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
             extras["disp_right"] = predict_right(model, left, right, cfg.iters)
         if cfg.needs("dde") and (cfg.filter == "dde" or _has_features(out_o)):
             extras["dde_conf"] = dde_from_output(out_o, cfg.dde_interp, cfg.dde_upsample)
-    preds = {s: _plain(p) for s, p in preds.items()}
-    iters = [_plain(d) for d in iters]
-    extras = {k: _plain(v) for k, v in extras.items()}
-    delta_low = _plain(delta_low)
     disp = preds[1.0]
     if delta_low is None:
         w_ic, delta = filters.ipcf(iters, eps=cfg.eps_ic, tau=cfg.tau_ic, n=n)
