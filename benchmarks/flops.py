@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_commit  # noqa: E402
+from _common import add_clock_argument, git_commit, now, set_clock  # noqa: E402
 from selftrain_speed import build_steps  # noqa: E402
 
 # operators whose FLOPs FlopCounterMode counts: convolutions, matrix products and their backward
@@ -41,9 +40,9 @@ def sustained_gflops(n: int = 2048, reps: int = 8) -> float:
         a @ b
     times = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = now()
         a @ b
-        times.append(time.perf_counter() - t0)
+        times.append(now() - t0)
     return 2 * n ** 3 / statistics.median(times) / 1e9
 
 
@@ -89,7 +88,9 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--matmul", type=int, default=2048, help="size of the square fp32 matmul")
     ap.add_argument("--no-profile", action="store_true")
+    add_clock_argument(ap)
     args = ap.parse_args()
+    set_clock(args.clock)
     torch.set_num_threads(args.threads)
     fns, opt, _ = build_steps("raft_stereo_tiny", 4, (96, 192), (128, 256), 8, 100,
                               variants=("cst_crop_teacher", "cst_cache_off"))
@@ -106,9 +107,9 @@ def main() -> None:
         order = list(fns) if rep % 2 == 0 else list(fns)[::-1]
         for k in order:
             step += 1
-            t0 = time.perf_counter()
+            t0 = now()
             run_step(fns[k], opt, step)
-            times[k].append(time.perf_counter() - t0)
+            times[k].append(now() - t0)
         rates.append(sustained_gflops(args.matmul))
     peak = statistics.median(rates)
     print(f"raft_stereo_tiny, batch 4, crops 96x192, threads {args.threads}, {args.reps} interleaved reps, "

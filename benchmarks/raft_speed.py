@@ -41,6 +41,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import add_clock_argument, now, set_clock  # noqa: E402
+
 CONFIGS = {
     "default": ("raft_stereo", {}),
     "realtime": ("raft_stereo_realtime", dict(shared_backbone=True, n_downsample=3, n_gru_layers=2,
@@ -143,9 +146,9 @@ def time_interleaved(models: dict, phase: str, inputs, iters: int, reps: int) ->
     for rep in range(reps):
         order = list(models) if rep % 2 == 0 else list(models)[::-1]
         for which in order:
-            t0 = time.perf_counter()
+            t0 = now()
             step(which, models[which], phase, *pick(which), iters)
-            times[which].append(time.perf_counter() - t0)
+            times[which].append(now() - t0)
     return times
 
 
@@ -212,7 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compile", action="store_true", help="torch.compile ours (compile time reported)")
     parser.add_argument("--child", choices=["ours", "theirs"], help=argparse.SUPPRESS)
     parser.add_argument("--phase", choices=["forward", "train"], help=argparse.SUPPRESS)
+    add_clock_argument(parser)
     opts = parser.parse_args(argv)
+    set_clock(opts.clock)
     if opts.child:
         child(opts)
         return 0
@@ -240,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         if opts.compile:
             t0 = time.perf_counter()
             step("ours", run_ours, phase, *ours_inputs, opts.iters)
-            print(f"{phase:8s} torch.compile: first call (compile + run) {time.perf_counter() - t0:.1f} s")
+            print(f"{phase:8s} torch.compile: first call (compile + run) {time.perf_counter() - t0:.1f} s wall")
         models = {"ours": run_ours, "theirs": theirs}
         if phase == "forward":
             models["ours_all_iters"] = run_ours

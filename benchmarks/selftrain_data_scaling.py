@@ -20,13 +20,12 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_commit  # noqa: E402
+from _common import add_clock_argument, git_commit, now, set_clock  # noqa: E402
 from selftrain_speed import build_steps  # noqa: E402
 
 
@@ -64,7 +63,9 @@ def main() -> None:
     ap.add_argument("--counts", default="1,11,50", help="numbers of unlabelled images")
     ap.add_argument("--steps", type=int, default=1000, help="steps replayed to count the cache misses")
     ap.add_argument("--ema-every", type=int, default=10, help="K (the demo uses 10, selftrain's default 100)")
+    add_clock_argument(ap)
     args = ap.parse_args()
+    set_clock(args.clock)
     torch.set_num_threads(args.threads)
     from cststereo.data.synthetic import SyntheticStereo
 
@@ -73,12 +74,12 @@ def main() -> None:
     del fns["supervised"]
 
     def one(fn, step):
-        t0 = time.perf_counter()
+        t0 = now()
         loss, _ = fn(step)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        return time.perf_counter() - t0
+        return now() - t0
 
     labeller = fns["cst_cache_on"].labeller
     for i in range(len(unl)):  # every image cached: the cache-on steps below are pure hits
@@ -98,9 +99,9 @@ def main() -> None:
         ts = []
         for r in range(2):
             labeller._cache.clear()
-            t0 = time.perf_counter()
+            t0 = now()
             labeller(("size", size, r), s.left, s.right)
-            ts.append(time.perf_counter() - t0)
+            ts.append(now() - t0)
         passes[size] = min(ts)
     print(f"raft_stereo_tiny, batch 4, crops 96x192, K={args.ema_every}, threads {args.threads}, "
           f"commit {git_commit()}, torch {torch.__version__}")

@@ -16,9 +16,13 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
+import sys
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import add_clock_argument, now, set_clock  # noqa: E402
 
 
 class InMemory(torch.utils.data.Dataset):
@@ -80,19 +84,21 @@ def main() -> None:
     ap.add_argument("--image", default="128x256", help="size of the unlabelled images")
     ap.add_argument("--images", type=int, default=16, help="number of unlabelled images (<= 64 for the target)")
     ap.add_argument("--ema-every", type=int, default=100)
+    add_clock_argument(ap)
     args = ap.parse_args()
+    set_clock(args.clock)
     torch.set_num_threads(args.threads)
     crop = tuple(int(v) for v in args.crop.split("x"))
     size = tuple(int(v) for v in args.image.split("x"))
     fns, opt, unlabelled = build_steps(args.model, args.batch, crop, size, args.images, args.ema_every)
 
     def one(fn, step):
-        t0 = time.perf_counter()
+        t0 = now()
         loss, _ = fn(step)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        return time.perf_counter() - t0
+        return now() - t0
 
     # warm-up, then interleaved repetitions; the CST cache sees a realistic hit rate because its
     # steps walk through the unlabelled set as in training (EMA updates every K steps).
@@ -101,10 +107,10 @@ def main() -> None:
     for k, fn in fns.items():
         one(fn, step)
     labeller = fns["cst_cache_on"].labeller
-    t0 = time.perf_counter()
+    t0 = now()
     for i in range(len(unlabelled)):  # fill the cache: the cost paid once per image per teacher version
         labeller(("u", 0, i), unlabelled[i].left, unlabelled[i].right)
-    t_fill = (time.perf_counter() - t0) / len(unlabelled)
+    t_fill = (now() - t0) / len(unlabelled)
     for r in range(args.reps):
         for k, fn in fns.items():
             step += 1

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_commit  # noqa: E402
+from _common import add_clock_argument, git_commit, now, set_clock  # noqa: E402
 
 from cststereo.selftrain.teacher import FilterConfig, teacher_pass  # noqa: E402
 
@@ -49,7 +48,9 @@ def main() -> None:
     ap.add_argument("--image", default="128x256", help="full unlabelled image HxW")
     ap.add_argument("--crop", default="96x192")
     ap.add_argument("--batch", type=int, default=4)
+    add_clock_argument(ap)
     args = ap.parse_args()
+    set_clock(args.clock)
     torch.set_num_threads(args.threads)
     from cststereo.data.synthetic import SyntheticStereo
     from cststereo.models import load_checkpoint
@@ -75,9 +76,9 @@ def main() -> None:
         for rep in range(args.reps):
             order = list(VARIANTS) if rep % 2 == 0 else list(VARIANTS)[::-1]
             for k in order:
-                t0 = time.perf_counter()
+                t0 = now()
                 run(k, left, right)
-                times[k].append(time.perf_counter() - t0)
+                times[k].append(now() - t0)
         med = {k: statistics.median(v) for k, v in times.items()}
         base = med[next(iter(VARIANTS))]
         print(f"{label}: {tuple(left.shape)}")
