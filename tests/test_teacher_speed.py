@@ -5,6 +5,7 @@ import torch
 from cststereo.errors import ConfigError, InputError
 from cststereo.models import create_model
 from cststereo.selftrain import filters
+from cststereo.selftrain import teacher as T
 from cststereo.selftrain.teacher import FilterConfig, lowres_ipcf_delta, teacher_pass
 from cststereo.types import StereoOutput
 
@@ -132,3 +133,15 @@ def test_selection_score_unchanged_by_final_only_upsampling(tiny):
         d_l = model(left, right, iters=4).disp  # every iteration upsampled
     expect = score_prediction(left, right, d_l, predict_right(model, left, right, 4), SelectionConfig())
     assert got == pytest.approx(float(expect), abs=1e-5)
+
+
+def test_tiny_training_weights_are_flushed_to_zero():
+    """Weights < 1e-12 become 0 (no subnormal gradients); the diagnostic maps keep their values."""
+    from test_teacher import H, W, FakeStereo, make_pair
+
+    green = torch.linspace(0, 255, W).expand(H, W)  # iteration differences 0..10 px
+    left, right = make_pair(5.0, green)
+    out = teacher_pass(FakeStereo(osc=5.0), left, right, FilterConfig(filter="ipcf", norm="px"))
+    tiny = out.w_ic < T.WEIGHT_FLOOR
+    assert bool(tiny.any()) and bool((out.w_ic[tiny] > 0).any())  # subnormal weights do occur
+    assert torch.equal(out.weight, torch.where(tiny, torch.zeros_like(out.w_ic), out.w_ic))

@@ -104,7 +104,8 @@ class TeacherOutput:
     iters: the last full-resolution iterations of the scale-1 pass, P^(n-m+1)..P^n (all n with
     ``upsample="all"`` or a model that cannot skip; P^ceil(n/2)..P^n, what IPCF reads, by default;
     only P^n with ``ipcf_res="low"``); n_iters: n; w_rc/sigma and w_soft = w_rc * w_ic are None when
-    MRPCF was not computed; weight: the training weight for ``cfg.mode``/``cfg.filter``;
+    MRPCF was not computed; weight: the training weight for ``cfg.mode``/``cfg.filter`` (values
+    below ``WEIGHT_FLOOR`` = 1e-12 set to 0: no subnormal gradients in the student's backward);
     extras: ``disp_right``, ``lrc_diff``, ``w_lrc``, ``dde_conf``, ``w_dde`` when computed,
     ``cap_exceed_frac`` (float) for models with a ``max_disp``.
     """
@@ -176,6 +177,11 @@ def resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
     """The input size of the pass at ``scale`` (rounded, at least 1 px)."""
     return max(1, round(height * scale)), max(1, round(width * scale))
+
+
+# Training weights below this are set to 0: they change a loss by less than 1e-12 of its value, and
+# left in they make the backward pass compute on subnormal floats (measured: a CST step 3x slower on CPU).
+WEIGHT_FLOOR = 1e-12
 
 
 def _can_skip_upsampling(model: nn.Module) -> bool:
@@ -366,5 +372,6 @@ def teacher_pass(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
         extras["cap_exceed_frac"] = cap
     weight = filters.combine(cfg.mode, cfg.filter, w_rc=w_rc, w_ic=w_ic, w_lrc=extras.get("w_lrc"),
                              w_dde=extras.get("w_dde"), like=disp)
+    weight = weight.masked_fill(weight < WEIGHT_FLOOR, 0.0)  # see WEIGHT_FLOOR
     return TeacherOutput(disp=disp, preds_by_scale=preds, iters=iters, w_rc=w_rc, w_ic=w_ic,
                          w_soft=w_soft, sigma=sigma, delta=delta, extras=extras, weight=weight, n_iters=n)
