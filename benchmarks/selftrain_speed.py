@@ -84,13 +84,18 @@ def main() -> None:
     ap.add_argument("--image", default="128x256", help="size of the unlabelled images")
     ap.add_argument("--images", type=int, default=16, help="number of unlabelled images (<= 64 for the target)")
     ap.add_argument("--ema-every", type=int, default=100)
+    ap.add_argument("--teacher-iters", type=int, default=None,
+                    help="filters.iters of the teacher (an option that changes the labels; default: eval_iters)")
     add_clock_argument(ap)
     args = ap.parse_args()
     set_clock(args.clock)
     torch.set_num_threads(args.threads)
     crop = tuple(int(v) for v in args.crop.split("x"))
     size = tuple(int(v) for v in args.image.split("x"))
-    fns, opt, unlabelled = build_steps(args.model, args.batch, crop, size, args.images, args.ema_every)
+    from cststereo.selftrain.teacher import FilterConfig
+
+    fns, opt, unlabelled = build_steps(args.model, args.batch, crop, size, args.images, args.ema_every,
+                                       filters=FilterConfig(iters=args.teacher_iters))
 
     def one(fn, step):
         t0 = now()
@@ -118,7 +123,8 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in times.items()}
     on = fns["cst_cache_on"].labeller
     print(f"model {args.model}, batch {args.batch}, crop {crop[0]}x{crop[1]}, unlabelled {args.images} images of "
-          f"{size[0]}x{size[1]}, K={args.ema_every}, threads {args.threads}, {args.reps} interleaved reps")
+          f"{size[0]}x{size[1]}, K={args.ema_every}, threads {args.threads}, {args.reps} interleaved reps, "
+          f"teacher iters {args.teacher_iters or 'eval_iters'}, clock {args.clock}")
     for k, v in med.items():
         print(f"  {k:16s} median {v:.3f} s/step  (min {min(times[k]):.3f})")
     print(f"  ratio cst(cache off) / supervised = {med['cst_cache_off'] / med['supervised']:.2f}  (target <= 2.5)")
