@@ -13,6 +13,8 @@ Every ablation of the paper is a config value (use --set):
   filters.mode=none|hard|soft        filters.filter=both|mrpcf|ipcf|lrc|dde
   ema_every=K (or "never")           ema_decay=lambda
   filters.scales=[1.5,1,0.75]        cache=true|false   teacher_input=full|crop
+  cheaper teacher (options that change the labels, docs/method.md): filters.iters=8
+  (fewer teacher iterations), filters.ipcf_res=low (IPCF from the low-resolution iterations)
 
 The run ends by naming the checkpoint to use next and why. An --out that already holds a run
 is refused unless --resume (continue it; alone it reads the saved config, --set steps=N
