@@ -16,6 +16,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from cststereo.errors import ConfigError, InputError, check_same_size, check_shape
+from cststereo.models.base import StereoModel, unpad
 from cststereo.selftrain import filters
 from cststereo.types import StereoOutput
 
@@ -40,7 +41,7 @@ class FilterConfig:
     ipcf_res: ``full`` (the paper: IPCF on the full-resolution iterations) or ``low``: the
         differences of the low-resolution iterations (``aux["disp_lowres_iters"]``, x factor), averaged
         over the same k, then bilinearly upsampled; only the final prediction is upsampled. A
-        different (cheaper) map, see docs/method.md section 12.
+        different (cheaper) map, see docs/method.md ("Teacher cost").
     norm: ``px`` compares sigma (px^2) and delta (px) with tau_rc / tau_ic as they are (the paper);
         ``disparity`` makes both scale-aware: sigma * (ref_disp / d)^2 and delta * ref_disp / d with
         d = max(P^O, min_disp), i.e. eps/tau are the paper's values at a disparity of ``ref_disp`` px
@@ -185,8 +186,6 @@ WEIGHT_FLOOR = 1e-12
 
 
 def _can_skip_upsampling(model: nn.Module) -> bool:
-    from cststereo.models.base import StereoModel
-
     return isinstance(model, StereoModel)
 
 
@@ -300,8 +299,8 @@ def ipcf_keep(n: int, cfg: FilterConfig) -> int | None:
 def lowres_ipcf_delta(out: StereoOutput) -> torch.Tensor:
     """IPCF's delta from the low-resolution iterations, upsampled to the output's H,W (B,1,H,W px).
 
-    mean over k = ceil(n/2)..n-1 (n = number of iterations) of ``|p^{k+1} - p^k| * factor`` on the padded low-res grid
-    (``aux["disp_lowres_iters"]``), bilinearly upsampled by ``factor`` and unpadded.
+    mean over k = ceil(n/2)..n-1 (n iterations) of ``|p^{k+1} - p^k| * factor`` on the padded
+    low-res grid (``aux["disp_lowres_iters"]``), bilinearly upsampled by ``factor`` and unpadded.
     """
     aux = out.aux
     if not aux.get("disp_lowres_iters") or "factor" not in aux:
@@ -309,8 +308,6 @@ def lowres_ipcf_delta(out: StereoOutput) -> torch.Tensor:
                          "this model does not expose them; use ipcf_res=full")
     factor = int(aux["factor"])
     low = filters.ipcf_delta([d.float() for d in aux["disp_lowres_iters"]]) * factor  # B,1,h,w
-    from cststereo.models.base import unpad
-
     pad = tuple(int(p) for p in aux.get("pad", (0, 0, 0, 0)))
     up = unpad(F.interpolate(low, scale_factor=factor, mode="bilinear", align_corners=False), pad)
     check_shape("low-res IPCF map", up, tuple(out.disp.shape))
