@@ -229,6 +229,12 @@ def test_teacher_ipcf_uses_the_finest_level_and_dde_applies():
     assert torch.equal(t.disp, out.disp) and set(t.preds_by_scale) == {1.0, 0.8}
     conf = dde_from_output(out)
     assert conf.shape == (1, 1, 40, 72) and float(conf.min()) >= 0 and float(conf.max()) <= 1
+    # upsample_iters keeps the last predictions of a model that cannot skip, finest_start shifted
+    with torch.no_grad():
+        last3 = m(left, right, iters=4, upsample_iters=3)
+    assert len(last3.disp_iters) == 3 and last3.aux["finest_start"] == 0
+    assert all(torch.equal(a, b) for a, b in zip(last3.disp_iters, out.disp_iters[-3:]))
+    assert torch.equal(last3.disp, out.disp)
 
 
 def test_cli_selftrain_of_crestereo_tiny(tmp_path, capsys):

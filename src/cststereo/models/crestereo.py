@@ -306,6 +306,7 @@ class CREStereo(StereoModel):
     """
 
     name = "crestereo"
+    can_skip_upsampling = False  # every level's predictions are upsampled (forward keeps the last ones)
 
     def __init__(self, *, feature_dim: int = 256, encoder_widths: Sequence[int] = (64, 96, 128), nhead: int = 8,
                  motion_dims: Sequence[int] = (256, 192, 128, 64, 128), head_dim: int = 256,
