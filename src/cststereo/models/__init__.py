@@ -8,6 +8,8 @@ from cststereo.models.base import StereoModel, centred_padding
 from cststereo.models.registry import create_model, list_models, model_doc, register_model
 from cststereo.models import raft_stereo as _raft_stereo  # noqa: F401  (registers the presets)
 from cststereo.models.raft_stereo import RAFTStereo
+from cststereo.models import igev_stereo as _igev_stereo  # noqa: F401  (registers the presets)
+from cststereo.models.igev_stereo import IGEVStereo
 from cststereo.models.checkpoint import (
     load_checkpoint,
     map_raft_stereo_keys,
@@ -17,6 +19,7 @@ from cststereo.models.checkpoint import (
 )
 
 __all__ = [
+    "IGEVStereo",
     "RAFTStereo",
     "StereoModel",
     "centred_padding",

@@ -56,13 +56,16 @@ def _blend(taps: torch.Tensor, frac: torch.Tensor) -> torch.Tensor:
 class CorrPyramid1D:
     """``reg`` backend: all-pairs correlation volume, pooled along the right image's width."""
 
-    def __init__(self, fmap1: torch.Tensor, fmap2: torch.Tensor, *, levels: int, radius: int):
-        # fmap1, fmap2: B,C,h,w
+    def __init__(self, fmap1: torch.Tensor, fmap2: torch.Tensor, *, levels: int, radius: int,
+                 scale: float | None = None):
+        # fmap1, fmap2: B,C,h,w; scale: None = 1/sqrt(C) (RAFT-Stereo), 1.0 = unnormalised (IGEV)
         self.levels, self.radius = levels, radius
         c = fmap1.shape[1]
         f1 = fmap1.permute(0, 2, 3, 1)  # B,h,w,C
         f2 = fmap2.permute(0, 2, 1, 3)  # B,h,C,w2
-        vol = torch.matmul(f1, f2) / math.sqrt(c)  # B,h,w,w2
+        vol = torch.matmul(f1, f2)  # B,h,w,w2
+        if scale is None or scale != 1.0:
+            vol = vol / math.sqrt(c) if scale is None else vol * scale
         self.pyramid = []  # each B,h,w,w2_i+2 (a zero column each side)
         for i in range(levels):
             if i > 0:
