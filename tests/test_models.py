@@ -37,6 +37,28 @@ def model(request) -> StereoModel:
     return create_model(request.param).eval()
 
 
+RAFT_NAMES = [n for n in list_models() if n.startswith("raft_stereo")]
+# the heaviest checks (backward, three passes) skip the full-size IGEV models to keep the suite fast on
+# 2 cores; their architecture is the tiny ones' with wider layers, and the parity tests run them forward
+LIGHT_NAMES = [n for n in list_models() if n not in ("igev_stereo", "selective_igev")]
+
+
+@pytest.fixture(scope="module", params=LIGHT_NAMES)
+def light_model(request) -> StereoModel:
+    torch.manual_seed(0)
+    return create_model(request.param).eval()
+
+
+@pytest.fixture(scope="module", params=RAFT_NAMES)
+def raft_model(request) -> StereoModel:
+    torch.manual_seed(0)
+    return create_model(request.param).eval()
+
+
+def _is_igev(model) -> bool:
+    return "max_disp" in model.config
+
+
 # ---------------------------------------------------------------------- registry
 def test_registry_lists_presets_and_rejects_unknown_names():
     assert {"raft_stereo", "raft_stereo_realtime", "raft_stereo_tiny"} <= set(list_models())
@@ -86,16 +108,23 @@ def test_output_contract_on_odd_sizes(model):
     assert f == model.factor
     ph, pw = 64 // f, 64 // f  # 35x47 padded to 64x64
     assert [tuple(d.shape) for d in out.aux["disp_lowres_iters"]] == [(2, 1, ph, pw)] * 3
-    assert out.aux["fmap1"].shape == (2, model.config["feature_dim"], ph, pw) == out.aux["fmap2"].shape
+    channels = 96 if _is_igev(model) else model.config["feature_dim"]
+    assert out.aux["fmap1"].shape == (2, channels, ph, pw) == out.aux["fmap2"].shape
     assert out.aux["pad"] == centred_padding(35, 47, 32) == (8, 9, 14, 15)
-    assert out.aux["corr_scale"] == pytest.approx(model.config["feature_dim"] ** -0.5)
+    assert out.aux["corr_scale"] == pytest.approx(1.0 if _is_igev(model) else channels ** -0.5)
+    if _is_igev(model):  # the geometry volume's initial disparity and distribution
+        bins = model.max_disp // 4
+        assert out.aux["init_disp"].shape == (2, 1, ph, pw) and out.aux["init_disp_up"].shape == (2, 1, 35, 47)
+        assert out.aux["disp_prob"].shape == (2, bins, ph, pw)
+        assert torch.allclose(out.aux["disp_prob"].sum(1), torch.ones(2, ph, pw), atol=1e-5)
+        assert 0 <= float(out.aux["init_disp"].min()) and float(out.aux["init_disp"].max()) <= bins - 1
     # full-res prediction after each iteration = convex upsampling of that iteration's low-res one:
     # its mean over the (unpadded) image tracks f * low-res mean closely for every iteration
     assert not torch.allclose(out.disp_iters[0], out.disp_iters[-1])
 
 
 def test_default_iterations_follow_the_mode(model):
-    left, right = pair(1, 32, 32)
+    left, right = pair(2, 32, 32)  # batch 2: IGEV's 1/32 features are 1x1 here, train-mode BN needs 2 values
     saved = (model.train_iters, model.eval_iters)
     model.train_iters, model.eval_iters = 2, 3
     try:
@@ -107,7 +136,8 @@ def test_default_iterations_follow_the_mode(model):
         model.eval()
 
 
-def test_train_mode_same_type_and_gradients_reach_encoders(model):
+def test_train_mode_same_type_and_gradients_reach_encoders(light_model):
+    model = light_model
     left, right = pair(1, 32, 64)
     model.train()
     try:
@@ -115,9 +145,17 @@ def test_train_mode_same_type_and_gradients_reach_encoders(model):
         assert isinstance(out, StereoOutput) and len(out.disp_iters) == 2
         assert out.disp.shape == (1, 1, 32, 64) and torch.equal(out.disp, out.disp_iters[-1])
         model.zero_grad(set_to_none=True)
-        sum(d.mean() for d in out.disp_iters).backward()
-        feature_net = model.conv2 if model.shared_backbone else model.fnet
-        for part in (model.cnet.conv1, feature_net, model.update_block.gru08, model.update_block.mask):
+        loss = sum(d.mean() for d in out.disp_iters)
+        if _is_igev(model):  # the classifier learns from the init-disparity loss only (iterations start detached)
+            loss = loss + out.aux["init_disp_up"].mean()
+        loss.backward()
+        if _is_igev(model):
+            parts = (model.cnet.conv1, model.feature.conv_stem, model.cost_agg.conv1, model.classifier,
+                     model.update_block.gru04, model.spx_gru, model.spx)
+        else:
+            feature_net = model.conv2 if model.shared_backbone else model.fnet
+            parts = (model.cnet.conv1, feature_net, model.update_block.gru08, model.update_block.mask)
+        for part in parts:
             grads = [p.grad for p in part.parameters()]
             assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
     finally:
@@ -136,7 +174,8 @@ def test_padding_is_replicate_and_centred(model):
     assert torch.allclose(small, big[..., t:big.shape[-2] - b, l:big.shape[-1] - r], atol=1e-5)
 
 
-def test_reg_and_alt_agree(model):
+def test_reg_and_alt_agree(raft_model):
+    model = raft_model
     alt = create_model(model.name, **{**model.config, "corr_implementation": "alt"}).eval()
     alt.load_state_dict(model.state_dict())
     switched = create_model(model.name, **model.config)
@@ -171,14 +210,17 @@ def test_bad_inputs_raise_input_error(model):
         model(left * float("nan"), right)
 
 
-def test_disp_init_starts_the_iterations(model):
+def test_disp_init_starts_the_iterations(light_model):
+    model = light_model
     left, right = pair(1, 32, 64)
     f = model.factor
     init = torch.full((1, 1, 32 // f, 64 // f), 2.0)
     with torch.no_grad():
-        zero = model(left, right, iters=1, disp_init=torch.zeros_like(init))
         plain = model(left, right, iters=1)
-        moved = model(left, right, iters=1, disp_init=init)
+        # RAFT-Stereo starts from 0, IGEV from the geometry volume's soft-argmax
+        start = plain.aux["init_disp"] if _is_igev(model) else torch.zeros_like(init)
+        zero = model(left, right, iters=1, disp_init=start)
+        moved = model(left, right, iters=1, disp_init=start + init)
     assert torch.allclose(zero.disp, plain.disp, atol=1e-6)
     assert not torch.allclose(moved.disp, plain.disp, atol=1e-3)
 

@@ -157,6 +157,11 @@ class IGEVStereo(StereoModel):
 
     def forward_padded(self, left: torch.Tensor, right: torch.Tensor, *, iters: int,
                        disp_init: torch.Tensor | None) -> tuple[list[torch.Tensor], dict[str, Any]]:
+        b, _, h, w = left.shape
+        if b * (h // 32) * (w // 32) == 1 and any(m.training for m in self.feature.modules()
+                                                  if isinstance(m, nn.BatchNorm2d)):
+            raise InputError(f"a batch of 1 image of {h}x{w} (padded) leaves one value per channel at 1/32, too "
+                             "few for train-mode batch norm: use a batch >= 2, larger images or freeze_bn()")
         image1 = 2 * (left / 255.0) - 1.0  # B,3,H,W in [-1, 1]
         image2 = 2 * (right / 255.0) - 1.0
         v = self.volume(image1, image2)

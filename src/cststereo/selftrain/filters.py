@@ -6,7 +6,8 @@ and returns weights in [0, 1] together with the raw score it was derived from:
 - :func:`mrpcf`: multi-resolution prediction consistency (paper Eq. 1-2, sign fixed, method.md 2);
 - :func:`ipcf`: iterative prediction consistency (paper Eq. 3-4, index range fixed, method.md 3);
 - :func:`lrc`: left-right consistency baseline (method.md 7);
-- :func:`dde_from_features` / :func:`dde_weight`: softmax-mass confidence of a 1-D correlation
+- :func:`dde_from_features` / :func:`dde_from_distribution` / :func:`dde_weight`: softmax-mass
+  confidence of a 1-D correlation (or of a model's own distribution over disparities)
   row (DDE baseline for RAFT-Stereo-like models, method.md 7);
 - :func:`combine`: the training weight of each ablation mode and filter (method.md 4).
 
@@ -203,8 +204,31 @@ def dde_from_features(fmap1: torch.Tensor, fmap2: torch.Tensor, disp_lowres: tor
     xs = torch.arange(dims["w"], dtype=torch.float32, device=fmap1.device)
     centre = xs.view(1, 1, -1) - disp_lowres.float()[:, 0]  # B,h,w: matching column x2
     conf = _window_mass(prob, centre.unsqueeze(-1), interp)[..., 0]  # B,h,w
-    conf = conf.unsqueeze(1)  # B,1,h,w
-    size = (dims["h"] * factor, dims["w"] * factor)
+    return _upsample_conf(conf.unsqueeze(1), factor, pad, upsample)
+
+
+def dde_from_distribution(prob: torch.Tensor, disp_lowres: torch.Tensor, factor: int,
+                          pad: Sequence[int] = (0, 0, 0, 0), interp: str = "round",
+                          upsample: str = "nearest") -> torch.Tensor:
+    """DDE confidence from a distribution over disparity bins (IGEV's geometry volume).
+
+    prob: B,D,h,w, probabilities of the disparities 0..D-1 (low-res px) on the padded grid;
+    disp_lowres: B,1,h,w final disparity in low-res px. Confidence = mass within +-1 bin of the
+    estimate (bins outside 0..D-1 hold none), then upsampled and cropped as in
+    :func:`dde_from_features`. Returns B,1,H,W float32 in [0, 1].
+    """
+    dims = check_shape("prob", prob, ("B", "D", "h", "w"))
+    check_shape("disp_lowres", disp_lowres, (dims["B"], 1, dims["h"], dims["w"]))
+    if factor < 1 or len(pad) != 4 or min(pad) < 0:
+        raise InputError(f"dde: factor must be >= 1 and pad 4 non-negative ints, got {factor}, {pad}")
+    p = prob.float().permute(0, 2, 3, 1)  # B,h,w,D
+    conf = _window_mass(p, disp_lowres.float()[:, 0].unsqueeze(-1), interp)[..., 0]  # B,h,w
+    return _upsample_conf(conf.unsqueeze(1), factor, pad, upsample)
+
+
+def _upsample_conf(conf: torch.Tensor, factor: int, pad: Sequence[int], upsample: str) -> torch.Tensor:
+    """B,1,h,w low-res confidence -> B,1,H,W: ``nearest`` / ``bilinear`` x factor, padding cropped."""
+    size = (conf.shape[-2] * factor, conf.shape[-1] * factor)
     if upsample == "nearest":
         conf = F.interpolate(conf, size=size, mode="nearest")
     elif upsample == "bilinear":

@@ -213,8 +213,16 @@ def dde_from_output(out: StereoOutput, interp: str = "round", upsample: str = "n
     when absent). The low-res disparity is ``aux["disp_lowres_iters"][-1]`` when present, else
     the padded final disparity average-pooled by ``factor`` and divided by it. The correlation
     is scaled by ``aux["corr_scale"]`` when present, else 1/sqrt(C).
+    A model whose aux holds ``disp_prob`` (B,D,h,w, IGEV-Stereo / Selective-IGEV: the geometry
+    encoding volume's softmax over disparity bins) gets the DDE of that distribution instead
+    (:func:`~cststereo.selftrain.filters.dde_from_distribution`).
     """
     aux = out.aux
+    if "disp_prob" in aux and "factor" in aux and aux.get("disp_lowres_iters"):
+        # models with a distribution over disparities (IGEV's geometry volume) use it directly
+        return filters.dde_from_distribution(aux["disp_prob"], aux["disp_lowres_iters"][-1].float(),
+                                             int(aux["factor"]), pad=tuple(int(p) for p in aux.get("pad", (0,) * 4)),
+                                             interp=interp, upsample=upsample)
     missing = [k for k in ("fmap1", "fmap2", "factor") if k not in aux]
     if missing:
         raise InputError(f"DDE needs aux {', '.join(missing)} from the model; this model does not "

@@ -1,0 +1,212 @@
+"""IGEV-Stereo / Selective-IGEV: parity with the authors' code, checkpoints, options, DDE.
+
+The fixture (tests/fixtures/igev_parity.*) was produced by tools/make_igev_fixture.py from the
+authors' code (gangweiX/IGEV e61a675, Windsrain/Selective-Stereo c39acbf): every weight is
+``seeded_tensor(key)`` rounded to fp16 except the calibrated BatchNorm2d/3d tensors and the two
+tamed disparity-feedback convs, which are stored. Here the weights are rebuilt, written as a
+``module.``-prefixed .pth like the authors' releases, loaded with ``load_checkpoint`` and run.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from cststereo.errors import ConfigError, InputError
+from cststereo.models import create_model, load_checkpoint
+from cststereo.models import igev_stereo as igev_module
+from cststereo.models.checkpoint import seeded_tensor
+from cststereo.models.igev_blocks import GeoEncodingLookup, context_upsample, gwc_volume
+from cststereo.selftrain import filters
+from cststereo.selftrain.teacher import FilterConfig, dde_from_output, teacher_pass
+
+FIXTURES = Path(__file__).parent / "fixtures"
+TOL = 1e-3  # px; the authors' own fp32 output moves by up to 2e-4 px across thread counts
+
+
+@pytest.fixture(scope="module")
+def fixture():
+    meta = json.loads((FIXTURES / "igev_parity.json").read_text())
+    return meta, load_file(str(FIXTURES / "igev_parity.safetensors"))
+
+
+def fixture_weights(meta, ref, cfg: str) -> dict[str, torch.Tensor]:
+    """The authors' state dict of configuration ``cfg`` (their key names, no prefix)."""
+    out = {}
+    for key, (shape, dtype) in meta["configs"][cfg]["keys"].items():
+        v = seeded_tensor(key, tuple(shape), getattr(torch, dtype))
+        out[key] = v.half().float() if v.is_floating_point() else v
+    prefix = f"{cfg}.w."
+    out.update({k[len(prefix):]: v.float() for k, v in ref.items() if k.startswith(prefix)})
+    return out
+
+
+def authors_pth(meta, ref, cfg: str, path: Path) -> Path:
+    torch.save({"module." + k: v for k, v in fixture_weights(meta, ref, cfg).items()}, path)
+    return path
+
+
+def loaded(meta, ref, cfg: str, tmp_path: Path):
+    spec = meta["configs"][cfg]
+    target = create_model(spec["model"], **spec["overrides"])
+    return load_checkpoint(authors_pth(meta, ref, cfg, tmp_path / f"{cfg}.pth"), model=target)
+
+
+# ---------------------------------------------------------------------- parity
+@pytest.mark.parametrize("cfg", ["igev", "igev_2gru", "selective", "selective_2gru"])
+def test_parity_with_authors_every_iteration_and_init(fixture, cfg, tmp_path):
+    meta, ref = fixture
+    model = loaded(meta, ref, cfg, tmp_path)
+    assert not model.training
+    with torch.no_grad():
+        out = model(ref["left"], ref["right"], iters=meta["iters"])
+    expect = ref[f"{cfg}.iters"]
+    assert len(out.disp_iters) == meta["iters"] == expect.shape[0]
+    for i in range(meta["iters"]):
+        assert (out.disp_iters[i] - expect[i]).abs().max() < TOL, f"iteration {i}"
+    assert (out.aux["init_disp"] - ref[f"{cfg}.init"]).abs().max() < TOL
+    assert (out.aux["init_disp_up"] - ref[f"{cfg}.init_up"]).abs().max() < TOL
+    # the fixture is not trivial: the iterations move, the output is pixels away from zero
+    assert float((expect[-1] - expect[0]).abs().mean()) > 0.1 and float(expect.abs().mean()) > 5
+
+
+def test_parity_odd_size_padding(fixture, tmp_path):
+    meta, ref = fixture
+    model = loaded(meta, ref, "igev", tmp_path)
+    with torch.no_grad():
+        out = model(ref["odd.left"], ref["odd.right"], iters=meta["iters"])
+    assert out.disp.shape == ref["odd.igev.test_up"].shape == (1, 1, 45, 110)
+    assert (out.disp - ref["odd.igev.test_up"]).abs().max() < TOL
+
+
+def test_fixture_fails_by_pixels_when_the_cost_volume_is_broken(fixture, tmp_path, monkeypatch):
+    meta, ref = fixture
+    model = loaded(meta, ref, "selective", tmp_path)
+    monkeypatch.setattr(igev_module, "gwc_volume", lambda a, b, d, g: gwc_volume(a, b, d, g) * 0)
+    with torch.no_grad():
+        out = model(ref["left"], ref["right"], iters=meta["iters"])
+    change = float((out.disp - ref["selective.iters"][-1]).abs().mean())
+    assert change > 0.5, change  # pixels, not 1e-4 (the authors' own zeroed run moved by ~1.1 px)
+
+
+# ---------------------------------------------------------------------- checkpoints
+def test_authors_checkpoint_loads_by_name_and_by_key_shapes(fixture, tmp_path):
+    meta, ref = fixture
+    path = authors_pth(meta, ref, "selective", tmp_path / "sel.pth")
+    by_name = load_checkpoint(path, model="selective_igev")
+    assert by_name.name == "selective_igev" and by_name.max_disp == 192  # max_disp changes no weight
+    weights = fixture_weights(meta, ref, "selective")
+    assert all(torch.equal(by_name.state_dict()[k], v) for k, v in weights.items())
+    assert load_checkpoint(path).name == "selective_igev"  # the only registered config with these keys
+    assert load_checkpoint(authors_pth(meta, ref, "igev", tmp_path / "igev.pth")).name == "igev_stereo"
+
+
+def test_wrong_family_and_damaged_checkpoints_name_the_keys(fixture, tmp_path):
+    meta, ref = fixture
+    igev_path = authors_pth(meta, ref, "igev", tmp_path / "igev.pth")
+    with pytest.raises(ConfigError, match=r"selective_igev.*missing key.*cam\.fc.*unexpected key.*context_zqr_convs"
+                                          r".*fits model 'igev_stereo'"):
+        load_checkpoint(igev_path, model="selective_igev")
+    sel_path = authors_pth(meta, ref, "selective", tmp_path / "sel.pth")
+    with pytest.raises(ConfigError, match=r"igev_stereo.*fits model 'selective_igev'"):
+        load_checkpoint(sel_path, model="igev_stereo")
+    weights = fixture_weights(meta, ref, "igev")
+    del weights["feature.block2.0.0.conv_dw.weight"]
+    weights["extra.weight"] = torch.zeros(1)
+    torch.save({"module." + k: v for k, v in weights.items()}, tmp_path / "bad.pth")
+    with pytest.raises(ConfigError, match=r"1 missing key.*feature\.block2\.0\.0\.conv_dw\.weight.*extra\.weight"):
+        load_checkpoint(tmp_path / "bad.pth", model="igev_stereo")
+
+
+# ---------------------------------------------------------------------- options and bad input
+def test_max_disp_and_options_are_validated():
+    for bad in (100, 0, 16, 96.0, "192"):
+        with pytest.raises(ConfigError, match="max_disp must be a positive multiple of 32"):
+            create_model("igev_stereo_tiny", max_disp=bad)
+    with pytest.raises(ConfigError, match="n_gru_layers must be 2..3 for selective"):
+        create_model("selective_igev_tiny", n_gru_layers=1)
+    with pytest.raises(ConfigError, match="unknown option.*feature_dim"):
+        create_model("igev_stereo", feature_dim=3)
+    m = create_model("igev_stereo_tiny", max_disp=64)
+    assert m.max_disp == 64 and m.config["max_disp"] == 64
+    assert create_model(m.name, **m.config).config == m.config
+    tiny = create_model("selective_igev_tiny")
+    assert (tiny.max_disp, tiny.n_gru_layers, tiny.config["hidden_dims"], tiny.train_iters) == (96, 2, [48] * 3, 8)
+
+
+def test_small_images_and_train_mode_batch_of_one_get_clear_errors():
+    model = create_model("igev_stereo_tiny").eval()
+    left = torch.rand(1, 3, 31, 64) * 255
+    with pytest.raises(InputError, match="minimum is 32x32"):
+        model(left, left)
+    model.train()
+    with pytest.raises(InputError, match="batch >= 2"):
+        model(torch.rand(1, 3, 32, 32) * 255, torch.rand(1, 3, 32, 32) * 255, iters=1)
+    model.freeze_bn()  # the authors' recipe: BatchNorm2d frozen, BatchNorm3d training
+    assert all(not m.training for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    assert all(m.training for m in model.modules() if isinstance(m, torch.nn.BatchNorm3d))
+    assert model(torch.rand(1, 3, 32, 32) * 255, torch.rand(1, 3, 32, 32) * 255, iters=1).disp.shape == (1, 1, 32, 32)
+
+
+# ---------------------------------------------------------------------- building blocks
+def test_gwc_volume_and_lookup_against_direct_formulas():
+    g = torch.Generator().manual_seed(0)
+    f1, f2 = torch.randn(1, 16, 2, 12, generator=g), torch.randn(1, 16, 2, 12, generator=g)
+    vol = gwc_volume(f1, f2, 5, 4)
+    b, y, x, d, grp = 0, 1, 7, 3, 2
+    assert torch.allclose(vol[b, grp, d, y, x], (f1[b, 8:12, y, x] * f2[b, 8:12, y, x - d]).mean())
+    assert float(vol[:, :, 4, :, :4].abs().max()) == 0.0  # x - d < 0 reads nothing
+    geo = torch.randn(1, 3, 6, 2, 12, generator=g)
+    disp = torch.tensor([[[[2.25] * 12, [0.5] * 12]]])
+    feats = GeoEncodingLookup(f1, f2, geo, levels=2, radius=1)(disp)  # B, 2*(3+1)*3, h, w
+    assert feats.shape == (1, 24, 2, 12)
+    # level 0, channel 1, offset +1 at (y=0, x=5): volume at d = 3.25, linear between bins 3 and 4
+    assert torch.allclose(feats[0, 1 * 3 + 2, 0, 5], 0.75 * geo[0, 1, 3, 0, 5] + 0.25 * geo[0, 1, 4, 0, 5])
+    # level 0 correlation (channels 9..11), offset -1 at (y=1, x=5): x - d - 1 = 3.5, unnormalised dot product
+    dots = (f1[0, :, 1, 5:6] * f2[0, :, 1, :]).sum(0)
+    assert torch.allclose(feats[0, 9, 1, 5], 0.5 * dots[3] + 0.5 * dots[4], atol=1e-5)
+    # level 1 volume is pooled over pairs of bins: d/2 = 1.125 at offset 0 -> bins (2,3) and (4,5) averaged
+    pooled = 0.5 * (geo[0, 0, 0::2] + geo[0, 0, 1::2])
+    assert torch.allclose(feats[0, 12 + 1, 0, 5], 0.875 * pooled[1, 0, 5] + 0.125 * pooled[2, 0, 5], atol=1e-6)
+
+
+def test_context_upsample_of_a_constant_is_the_constant():
+    disp = torch.full((1, 1, 3, 4), 2.5)
+    w = torch.softmax(torch.randn(1, 9, 12, 16), dim=1)
+    up = context_upsample(disp, w)
+    assert up.shape == (1, 1, 12, 16)
+    assert torch.allclose(up[..., 4:8, 4:12], torch.full((1, 1, 4, 8), 2.5), atol=1e-6)  # interior
+    assert float(up[0, 0, 0, 0]) < 2.5  # the zero-padded border neighbours pull it down
+
+
+# ---------------------------------------------------------------------- CST: DDE and the max_disp cap
+def test_dde_uses_the_geometry_volume_and_the_cap_share_is_reported():
+    torch.manual_seed(0)
+    model = create_model("selective_igev_tiny", max_disp=32).eval()
+    left = torch.rand(1, 3, 40, 72) * 255
+    right = torch.roll(left, -4, dims=3)
+    with torch.no_grad():
+        out = model(left, right, iters=2)
+    conf = dde_from_output(out)
+    expect = filters.dde_from_distribution(out.aux["disp_prob"], out.aux["disp_lowres_iters"][-1], 4,
+                                           pad=out.aux["pad"])
+    assert conf.shape == (1, 1, 40, 72) and torch.equal(conf, expect)
+    # independent check of one pixel: the mass of the 3 bins around round(d) of the distribution
+    pl, _, pt, _ = out.aux["pad"]
+    yy, xx = (pt + 20) // 4, (pl + 30) // 4
+    d = float(out.aux["disp_lowres_iters"][-1][0, 0, yy, xx])
+    p = out.aux["disp_prob"][0, :, yy, xx]
+    k = round(d)
+    mass = float(sum(p[j] for j in range(k - 1, k + 2) if 0 <= j < p.numel()))
+    assert conf[0, 0, 20, 30].item() == pytest.approx(mass, abs=1e-5)
+    # the teacher counts the pixels whose up-scaled disparity reaches max_disp
+    cfg = FilterConfig(scales=(2.0, 1.0), mode="soft", filter="dde", iters=2)
+    with torch.no_grad():
+        res = teacher_pass(model, left, right, cfg)
+    share = float((res.disp * 2.0 >= 32).float().mean())
+    assert res.extras["cap_exceed_frac"] == pytest.approx(share) and res.stats()["cap_exceed_frac"] == pytest.approx(share)
+    with torch.no_grad():
+        assert torch.allclose(res.extras["dde_conf"], dde_from_output(model(left, right, iters=2)), atol=1e-6)
