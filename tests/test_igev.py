@@ -44,22 +44,41 @@ def fixture_weights(meta, ref, cfg: str) -> dict[str, torch.Tensor]:
     return out
 
 
-def authors_pth(meta, ref, cfg: str, path: Path) -> Path:
-    torch.save({"module." + k: v for k, v in fixture_weights(meta, ref, cfg).items()}, path)
-    return path
+@pytest.fixture(scope="module")
+def authors_pth(fixture, tmp_path_factory):
+    """cfg -> path of a module.-prefixed .pth of its weights, like the authors' releases (written once)."""
+    meta, ref = fixture
+    folder, cache = tmp_path_factory.mktemp("igev_pth"), {}
+
+    def get(cfg: str) -> Path:
+        if cfg not in cache:
+            cache[cfg] = folder / f"{cfg}.pth"
+            torch.save({"module." + k: v for k, v in fixture_weights(meta, ref, cfg).items()}, cache[cfg])
+        return cache[cfg]
+
+    return get
 
 
-def loaded(meta, ref, cfg: str, tmp_path: Path):
-    spec = meta["configs"][cfg]
-    target = create_model(spec["model"], **spec["overrides"])
-    return load_checkpoint(authors_pth(meta, ref, cfg, tmp_path / f"{cfg}.pth"), model=target)
+@pytest.fixture(scope="module")
+def loaded(fixture, authors_pth):
+    """cfg -> our model of the fixture's configuration, loaded from that .pth (built once, eval mode)."""
+    meta, _ = fixture
+    cache = {}
+
+    def get(cfg: str):
+        if cfg not in cache:
+            spec = meta["configs"][cfg]
+            cache[cfg] = load_checkpoint(authors_pth(cfg), model=create_model(spec["model"], **spec["overrides"]))
+        return cache[cfg]
+
+    return get
 
 
 # ---------------------------------------------------------------------- parity
 @pytest.mark.parametrize("cfg", ["igev", "igev_2gru", "selective", "selective_2gru"])
-def test_parity_with_authors_every_iteration_and_init(fixture, cfg, tmp_path):
+def test_parity_with_authors_every_iteration_and_init(fixture, loaded, cfg):
     meta, ref = fixture
-    model = loaded(meta, ref, cfg, tmp_path)
+    model = loaded(cfg)
     assert not model.training
     with torch.no_grad():
         out = model(ref["left"], ref["right"], iters=meta["iters"])
@@ -73,18 +92,18 @@ def test_parity_with_authors_every_iteration_and_init(fixture, cfg, tmp_path):
     assert float((expect[-1] - expect[0]).abs().mean()) > 0.1 and float(expect.abs().mean()) > 5
 
 
-def test_parity_odd_size_padding(fixture, tmp_path):
+def test_parity_odd_size_padding(fixture, loaded):
     meta, ref = fixture
-    model = loaded(meta, ref, "igev", tmp_path)
+    model = loaded("igev")
     with torch.no_grad():
         out = model(ref["odd.left"], ref["odd.right"], iters=meta["iters"])
     assert out.disp.shape == ref["odd.igev.test_up"].shape == (1, 1, 45, 110)
     assert (out.disp - ref["odd.igev.test_up"]).abs().max() < TOL
 
 
-def test_fixture_fails_by_pixels_when_the_cost_volume_is_broken(fixture, tmp_path, monkeypatch):
+def test_fixture_fails_by_pixels_when_the_cost_volume_is_broken(fixture, loaded, monkeypatch):
     meta, ref = fixture
-    model = loaded(meta, ref, "selective", tmp_path)
+    model = loaded("selective")
     monkeypatch.setattr(igev_module, "gwc_volume", lambda a, b, d, g: gwc_volume(a, b, d, g) * 0)
     with torch.no_grad():
         out = model(ref["left"], ref["right"], iters=meta["iters"])
@@ -93,27 +112,25 @@ def test_fixture_fails_by_pixels_when_the_cost_volume_is_broken(fixture, tmp_pat
 
 
 # ---------------------------------------------------------------------- checkpoints
-def test_authors_checkpoint_loads_by_name_and_by_key_shapes(fixture, tmp_path):
+def test_authors_checkpoint_loads_by_name_and_by_key_shapes(fixture, authors_pth, loaded):
     meta, ref = fixture
-    path = authors_pth(meta, ref, "selective", tmp_path / "sel.pth")
+    path = authors_pth("selective")
     by_name = load_checkpoint(path, model="selective_igev")
     assert by_name.name == "selective_igev" and by_name.max_disp == 192  # max_disp changes no weight
-    weights = fixture_weights(meta, ref, "selective")
-    assert all(torch.equal(by_name.state_dict()[k], v) for k, v in weights.items())
+    assert all(torch.equal(by_name.state_dict()[k], v) for k, v in loaded("selective").state_dict().items())
     assert load_checkpoint(path).name == "selective_igev"  # the only registered config with these keys
-    assert load_checkpoint(authors_pth(meta, ref, "igev", tmp_path / "igev.pth")).name == "igev_stereo"
+    assert load_checkpoint(authors_pth("igev")).name == "igev_stereo"
 
 
-def test_wrong_family_and_damaged_checkpoints_name_the_keys(fixture, tmp_path):
+def test_wrong_family_and_damaged_checkpoints_name_the_keys(fixture, authors_pth, loaded, tmp_path):
     meta, ref = fixture
-    igev_path = authors_pth(meta, ref, "igev", tmp_path / "igev.pth")
+    igev_path = authors_pth("igev")
     with pytest.raises(ConfigError, match=r"selective_igev.*missing key.*cam\.fc.*unexpected key.*context_zqr_convs"
                                           r".*fits model 'igev_stereo'"):
         load_checkpoint(igev_path, model="selective_igev")
-    sel_path = authors_pth(meta, ref, "selective", tmp_path / "sel.pth")
     with pytest.raises(ConfigError, match=r"igev_stereo.*fits model 'selective_igev'"):
-        load_checkpoint(sel_path, model="igev_stereo")
-    weights = fixture_weights(meta, ref, "igev")
+        load_checkpoint(authors_pth("selective"), model="igev_stereo")
+    weights = dict(loaded("igev").state_dict())
     del weights["feature.block2.0.0.conv_dw.weight"]
     weights["extra.weight"] = torch.zeros(1)
     torch.save({"module." + k: v for k, v in weights.items()}, tmp_path / "bad.pth")
