@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import torch
+import torch.nn.functional as F
 
 from cststereo.errors import InputError, check_shape
 
@@ -58,6 +59,22 @@ def sequence_loss(disp_iters: Sequence[torch.Tensor], gt: torch.Tensor, valid: t
         metrics = {"loss": float(loss.detach()), "epe": float(err.sum()) / n,
                    **{f"bad{t}": float((err > t).sum()) / n for t in (1, 3, 5)}}
     return loss, metrics
+
+
+def init_disparity_loss(init_up: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
+                        max_disp: float = 192.0) -> torch.Tensor:
+    """IGEV-Stereo's loss on the up-sampled initial disparity: smooth L1 (beta 1) over the pixels
+    that are valid, finite and below ``max_disp`` (mean over them; 0 when there are none).
+
+    init_up, gt, valid: B,1,H,W (px; valid bool or >= 0.5).
+    """
+    _check_iters([init_up], gt, "gt")
+    check_shape("valid", valid, tuple(gt.shape))
+    gt32 = gt.float()
+    mask = (valid >= 0.5) & torch.isfinite(gt32) & (gt32.abs() < max_disp)
+    if not bool(mask.any()):
+        return init_up.float().sum() * 0.0
+    return F.smooth_l1_loss(init_up.float()[mask], gt32[mask], beta=1.0)
 
 
 def selftrain_loss(disp_iters: Sequence[torch.Tensor], pseudo: torch.Tensor, weight: torch.Tensor,

@@ -13,6 +13,10 @@ most confident pixels, per image then averaged. Writes confidence.json and a plo
 Examples:
   cststereo confidence -c raft_stereo_tiny-synth --dataset motorcycle --data scale=0.5
   cststereo confidence -c runs/tiny/last.safetensors --dataset synthetic --data preset=target_weak --metric bad --threshold 2
+
+Models with a max_disp (igev_stereo*, selective_igev*) also report on stderr the share of pixels
+whose disparity, times the largest scale, reaches max_disp (the teacher's up-scaled pass cannot
+see beyond it); their dde row uses the geometry volume's distribution over disparities.
 """
 
 
@@ -35,6 +39,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     import json
+    import sys
     from pathlib import Path
 
     from cststereo.commands._common import load_model, setup_runtime, write_json
@@ -71,4 +76,7 @@ def run(args) -> int:
     else:
         print(f"{args.dataset}: {res['n_images']} images, metric {args.metric}")
         print(format_confidence_table(res["filters"]))
+    if res.get("cap_exceed_frac") is not None:  # to stderr: --json keeps stdout pure JSON
+        print(f"max_disp cap: {100 * res['cap_exceed_frac']:.2f} % of the pixels reach the model's max_disp at "
+              "the largest teacher scale (raise max_disp or lower the scales if this is not ~0)", file=sys.stderr)
     return 0

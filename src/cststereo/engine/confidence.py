@@ -49,7 +49,8 @@ def evaluate_confidence(model, dataset: Iterable, *, cfg: FilterConfig | None = 
     """Sparsification analysis of every filter on a labelled dataset.
 
     Returns ``{"filters": {name: {"ause", "auc", "keep50_epe", ...}}, "curves": {name: (density,
-    value)}, "per_image": [{"name", map name: its report}], "metric": ..., "n_images": N}`` with
+    value)}, "per_image": [{"name", map name: its report}], "metric": ..., "n_images": N,
+    "cap_exceed_frac": mean over images or None}`` with
     ``random`` and ``oracle`` rows included (``per_image`` has no oracle row).
     """
     from tqdm.auto import tqdm
@@ -62,12 +63,15 @@ def evaluate_confidence(model, dataset: Iterable, *, cfg: FilterConfig | None = 
     curves: dict[str, list] = {}
     names: list[str] = []
     rng = np.random.default_rng(seed)
+    caps: list[float] = []
     for i in tqdm(range(n), desc="confidence", disable=not progress, dynamic_ncols=True):
         s = dataset[i]
         if s.disp is None:
             raise InputError(f"sample {s.name or i} has no ground truth: confidence evaluation needs labels")
         names.append(s.name or str(i))
         t = teacher_pass(model, s.left[None].to(device), s.right[None].to(device), cfg)
+        if "cap_exceed_frac" in t.extras:
+            caps.append(float(t.extras["cap_exceed_frac"]))
         gt = s.disp[0].numpy()
         mask = s.valid[0].numpy() & np.isfinite(gt)
         if use_nocc and s.nocc is not None:
@@ -92,7 +96,9 @@ def evaluate_confidence(model, dataset: Iterable, *, cfg: FilterConfig | None = 
     return {"filters": result, "curves": {k: (c.density.tolist(), c.value.tolist()) for k, c in mean_curves.items()},
             "per_image": per_image,
             "metric": metric, "threshold": threshold, "n_images": n,
-            "ranking": "log-weights from sigma/delta (same order as w_rc, w_ic, w_soft)"}
+            "ranking": "log-weights from sigma/delta (same order as w_rc, w_ic, w_soft)",
+            # models with a max_disp (IGEV): share of pixels whose disparity x the largest scale reaches it
+            "cap_exceed_frac": float(np.mean(caps)) if caps else None}
 
 
 def _at_density(curves: Sequence, density: float) -> float:

@@ -24,7 +24,7 @@ from cststereo.engine.trainer import (Trainer, atomic_torch_save, load_trainer_s
 from cststereo.errors import ConfigError, InputError
 from cststereo.selftrain.augment import StrongAugConfig, strong_augment
 from cststereo.selftrain.ema import EMATeacher, parse_every
-from cststereo.selftrain.teacher import FilterConfig, teacher_pass
+from cststereo.selftrain.teacher import FilterConfig, _cap_exceed_frac, teacher_pass
 
 MAPS = ("disp", "weight", "w_rc", "w_ic", "w_soft")
 
@@ -222,6 +222,9 @@ class SelfTrainStep:
                 logs[f"mean_{key}"] = float(torch.stack([m[key] for m in maps]).mean())
         if all("w_soft" in m for m in maps):
             logs["frac_w_soft_gt_0.5"] = float((torch.stack([m["w_soft"] for m in maps]) > 0.5).float().mean())
+        cap = _cap_exceed_frac(self.teacher.module, target, self.cfg.filters.scales)
+        if cap is not None:  # share of pseudo-labels at the model's max_disp in the largest teacher scale
+            logs["cap_exceed_frac"] = cap
         logs["teacher_version"] = float(self.teacher.version)
         return loss, logs
 

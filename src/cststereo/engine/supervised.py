@@ -61,6 +61,9 @@ class TrainConfig:
     amp: Literal["none", "bf16"] = "none"
     device: str = "cpu"
     ema_decay: float | None = None  # also keep an EMA of the weights (saved as ema.safetensors)
+    freeze_bn: bool = False  # keep BatchNorm2d in eval mode (IGEV's SceneFlow recipe; BatchNorm3d still trains)
+    init_loss_weight: float = 1.0  # IGEV: weight of the smooth-L1 loss on the up-sampled initial disparity
+    init_max_disp: float = 192.0  # IGEV: ground truth >= this is masked out of that loss (the authors' 192)
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -73,6 +76,15 @@ PRESETS: dict[str, TrainConfig] = {
         ),
         batch_size=8, steps=200_000, lr=2e-4, train_iters=22,
     ),
+    # IGEV-Stereo's / Selective-IGEV's SceneFlow recipe (their train_stereo.py): finalpass only, batch 8,
+    # 200k steps, crop 320x736, lr 2e-4, 22 iterations, BatchNorm2d frozen, init-disparity smooth L1
+    # plus the sequence loss, ground truth >= 192 px masked.
+    **{f"sceneflow-{fam}": TrainConfig(
+        model=name,
+        datasets=(DatasetSpec("sceneflow", {"root": "datasets", "render_pass": "final"}, 1.0),),
+        batch_size=8, steps=200_000, lr=2e-4, train_iters=22, max_disp=192.0, freeze_bn=True,
+        augment=AugmentConfig(crop=(320, 736)),
+    ) for fam, name in (("igev", "igev_stereo"), ("selective", "selective_igev"))},
     # The synthetic source domain on CPU: the recipe of the shipped raft_stereo_tiny model.
     "tiny-synth": TrainConfig(
         model="raft_stereo_tiny",
@@ -84,6 +96,18 @@ PRESETS: dict[str, TrainConfig] = {
                               stretch_prob=0.5, max_stretch=0.1),
         save_every=250, log_every=10, num_workers=1, ema_decay=0.998,
     ),
+    # The same recipe for the tiny IGEV models (the shipped selective_igev_tiny-synth is trained with it):
+    # max_disp 96 covers the source domain's disparities at this size with a margin.
+    **{f"tiny-synth-{fam}": TrainConfig(
+        model=name,
+        datasets=(DatasetSpec("synthetic", {"preset": "source", "n": 1_000_000, "size": [128, 256]}, 1.0),),
+        val_dataset=DatasetSpec("synthetic", {"preset": "source", "n": 32, "size": [128, 256], "seed": 999}),
+        val_every=250,
+        batch_size=4, steps=3000, lr=4e-4, weight_decay=1e-5, pct_start=0.05, train_iters=8, init_max_disp=96.0,
+        augment=AugmentConfig(crop=(96, 192), min_log2_scale=-0.2, max_log2_scale=0.2,
+                              stretch_prob=0.5, max_stretch=0.1),
+        save_every=250, log_every=10, num_workers=1, ema_decay=0.998,
+    ) for fam, name in (("igev", "igev_stereo_tiny"), ("selective", "selective_igev_tiny"))},
     # Fine-tunes the tiny-synth model on the wider, real-like source domain (disparity up to a
     # third of the width, thin bars, textureless regions, exposure changes) mixed with the
     # original source domain against forgetting: the recipe of raft_stereo_tiny-wide.
@@ -141,12 +165,14 @@ def build_model(cfg: TrainConfig, device: torch.device):
 
 def supervised_step_fn(model, loader_iter, cfg: TrainConfig, device: torch.device):
     """The step function of plain supervised training: the next batch, sequence loss."""
-    from cststereo.losses import sequence_loss
+    from cststereo.losses import init_disparity_loss, sequence_loss
 
     iters = cfg.train_iters or model.train_iters
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16")
 
     def step_fn(step: int):
+        if cfg.freeze_bn:
+            model.freeze_bn()  # after the trainer's model.train()
         batch = next(loader_iter)
         left, right = batch["left"].to(device), batch["right"].to(device)
         disp, valid = batch["disp"].to(device), batch["valid"].to(device)
@@ -154,6 +180,10 @@ def supervised_step_fn(model, loader_iter, cfg: TrainConfig, device: torch.devic
             out = model(left, right, iters=iters)
         iters_fp32 = [d.float() for d in out.disp_iters]
         loss, metrics = sequence_loss(iters_fp32, disp, valid, gamma=cfg.gamma, max_disp=cfg.max_disp)
+        if "init_disp_up" in out.aux and cfg.init_loss_weight:
+            init = init_disparity_loss(out.aux["init_disp_up"], disp, valid, max_disp=cfg.init_max_disp)
+            loss = loss + cfg.init_loss_weight * init
+            metrics = {**metrics, "loss": float(loss.detach()), "init_loss": float(init.detach())}
         return loss, metrics
 
     return step_fn
