@@ -11,6 +11,10 @@ the held-out synthetic target set and on Motorcycle (GT used for evaluation only
 not fit ``--budget-min`` are listed as not run, never estimated. Writes docs/results.md and a JSON.
 
     python benchmarks/ablation.py --threads 2 --seeds 3 --steps 60 --budget-min 45
+    python benchmarks/ablation.py --model selective_igev_tiny --checkpoint runs/selective_tiny/ema.safetensors
+
+``--model NAME`` runs the table for another registered model: its start is ``--checkpoint`` (a
+project checkpoint of that model, or the authors' .pth) or else the shipped ``NAME-synth``.
 """
 from __future__ import annotations
 
@@ -55,7 +59,9 @@ def _score(model, datasets) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default="raft_stereo_tiny-synth")
+    ap.add_argument("--checkpoint", default=None,
+                    help="the pretrained start (default: the shipped <model>-synth)")
+    ap.add_argument("--model", default="raft_stereo_tiny", help="registered model name (default raft_stereo_tiny)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=60)
@@ -74,13 +80,23 @@ def main() -> None:
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
     from cststereo.models import load_checkpoint, resolve_checkpoint
 
-    init = str(resolve_checkpoint(args.checkpoint))
+    from cststereo.errors import CSTStereoError
+
+    try:
+        init = str(resolve_checkpoint(args.checkpoint or f"{args.model}-synth"))
+        start = load_checkpoint(init, model=args.model)
+    except CSTStereoError as exc:
+        hint = "" if args.checkpoint else (
+            f" (no shipped {args.model}-synth: train one, e.g. `cststereo train --preset tiny-synth-selective "
+            "--out runs/selective_tiny`, and pass --checkpoint runs/selective_tiny/ema.safetensors)")
+        sys.exit(f"ablation: {exc}{hint}")
+    print(f"start: {init} ({start.name}, {start.num_parameters() / 1e6:.2f} M parameters)")
     size = [160, 320]
     train_spec = DatasetSpec("synthetic", {"preset": args.target, "n": 48, "size": size, "seed": 1000})
     test_spec = DatasetSpec("synthetic", {"preset": args.target, "n": 12, "size": size, "seed": 5000})
     moto = DatasetSpec("motorcycle", {"scale": 0.5})
     evals = {"synthetic_target": test_spec.build(), "motorcycle": moto.build()}
-    base = SelfTrainConfig(init=init, datasets=(DatasetSpec(moto.name, moto.kwargs, 0.5),
+    base = SelfTrainConfig(init=init, model=args.model, datasets=(DatasetSpec(moto.name, moto.kwargs, 0.5),
                                                 DatasetSpec(train_spec.name, train_spec.kwargs, 0.5)),
                            batch_size=4, crop=(96, 192), steps=args.steps, ema_every=DEFAULT_K,
                            save_every=args.steps, log_every=10, teacher_input=args.teacher_input)
@@ -91,7 +107,8 @@ def main() -> None:
         if wanted and name not in wanted:
             continue
         if over is None:
-            results[name] = {"table": table, "runs": [_score(load_checkpoint(init), evals)], "seconds": 0.0}
+            results[name] = {"table": table, "runs": [_score(load_checkpoint(init, model=args.model), evals)],
+                             "seconds": 0.0}
             continue
         k = over.get("ema_every", DEFAULT_K)
         if isinstance(k, int) and k > args.steps:
