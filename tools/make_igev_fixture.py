@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import types
 from pathlib import Path
@@ -47,6 +46,9 @@ import numpy as np
 import torch
 
 from cststereo.models.checkpoint import seeded_tensor
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from make_raft_fixture import git_commit, make_pair  # noqa: E402  (the same input generator and commit lookup)
 
 ITERS = 4
 TAME = {"update_block.disp_head.conv2.weight": 0.05, "update_block.disp_head.conv2.bias": 0.05,
@@ -96,17 +98,6 @@ def import_authors(ref: Path):
     finally:
         sys.path.remove(str(ref))
     return igev, InputPadder
-
-
-def make_pair(rng: np.random.Generator, b: int, h: int, w: int, shift: int = SHIFT):
-    """A textured stereo-like pair, B,3,H,W float32 with integer values 0..255."""
-    coarse = torch.from_numpy(rng.random((b, 3, h // 8 + 2, (w + shift) // 8 + 2), dtype=np.float32))
-    smooth = torch.nn.functional.interpolate(coarse, size=(h, w + shift), mode="bilinear", align_corners=False)
-    tex = 0.7 * smooth + 0.3 * torch.from_numpy(rng.random((b, 3, h, w + shift), dtype=np.float32))
-    left = tex[..., shift:]
-    right = tex[..., :w] + 0.02 * torch.from_numpy(rng.standard_normal((b, 3, h, w), dtype=np.float32))
-    to_u8 = lambda x: (x.clamp(0, 1) * 255).round()  # noqa: E731
-    return to_u8(left).contiguous(), to_u8(right).contiguous()
 
 
 def perturb_bn(bn: torch.nn.modules.batchnorm._BatchNorm, gen: torch.Generator) -> None:
@@ -183,14 +174,6 @@ def noise_change(igev, model, left, right, ref: torch.Tensor) -> float:
     return float((moved - ref).abs().max())
 
 
-def git_commit(ref: Path) -> str | None:
-    try:
-        return subprocess.run(["git", "-C", str(ref), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--igev", type=Path, required=True, help="the authors' IGEV-Stereo folder (holds core/)")
@@ -201,9 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     opts = parser.parse_args(argv)
     torch.set_num_threads(1)
     rng = np.random.default_rng(20251216)
-    left, right = make_pair(rng, 1, *SIZE)
-    calib_left, calib_right = make_pair(rng, 1, *SIZE)
-    odd_left, odd_right = make_pair(rng, 1, 45, 110)
+    left, right = make_pair(rng, 1, *SIZE, shift=SHIFT)
+    calib_left, calib_right = make_pair(rng, 1, *SIZE, shift=SHIFT)
+    odd_left, odd_right = make_pair(rng, 1, 45, 110, shift=SHIFT)
     tensors = {"left": left, "right": right, "odd.left": odd_left, "odd.right": odd_right}
     commits = {"igev": opts.igev_commit or git_commit(opts.igev),
                "selective": opts.selective_commit or git_commit(opts.selective)}

@@ -91,6 +91,15 @@ class StereoModel(nn.Module):
         """Subclass hook: padded B,3,H',W' pair -> (list of B,1,H',W' positive disparities, aux)."""
         raise NotImplementedError
 
+    @staticmethod
+    def _check_init(disp_init: Any, b: int, h: int, w: int) -> torch.Tensor:
+        """``disp_init`` as float32 if it is a B,1,h,w tensor (low-res grid), else InputError."""
+        if not isinstance(disp_init, torch.Tensor) or tuple(disp_init.shape) != (b, 1, h, w):
+            got = tuple(disp_init.shape) if isinstance(disp_init, torch.Tensor) else type(disp_init).__name__
+            raise InputError(f"disp_init: expected low-res disparity of shape {(b, 1, h, w)} "
+                             f"(padded input / factor), got {got}")
+        return disp_init.float()
+
     def check_inputs(self, left: Any, right: Any) -> None:
         """Raise :class:`InputError` unless left/right are equal-size float B,3,H,W tensors."""
         for label, img in (("left", left), ("right", right)):

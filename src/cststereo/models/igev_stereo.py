@@ -184,14 +184,6 @@ class IGEVStereo(StereoModel):
                "corr_scale": 1.0, "max_disp": self.max_disp}
         return up_iters, aux
 
-    @staticmethod
-    def _check_init(disp_init: Any, b: int, h: int, w: int) -> torch.Tensor:
-        if not isinstance(disp_init, torch.Tensor) or tuple(disp_init.shape) != (b, 1, h, w):
-            got = tuple(disp_init.shape) if isinstance(disp_init, torch.Tensor) else type(disp_init).__name__
-            raise InputError(f"disp_init: expected low-res disparity of shape {(b, 1, h, w)} "
-                             f"(padded input / 4), got {got}")
-        return disp_init.float()
-
 
 def _validate(c: dict[str, Any]) -> None:
     """Raise ConfigError for option values the architecture cannot build."""

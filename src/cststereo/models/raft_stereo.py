@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cststereo.errors import ConfigError, InputError
+from cststereo.errors import ConfigError
 from cststereo.models.base import StereoModel
 from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock
 from cststereo.models.corr import CORR_IMPLEMENTATIONS
@@ -159,14 +159,6 @@ class RAFTStereo(StereoModel):
         aux = {"disp_lowres_iters": flow_iters, "factor": self.factor, "fmap1": fmap1, "fmap2": fmap2,
                "corr_scale": float(fmap1.shape[1]) ** -0.5}
         return up_iters, aux
-
-    @staticmethod
-    def _check_init(disp_init: torch.Tensor, b: int, h: int, w: int) -> torch.Tensor:
-        if not isinstance(disp_init, torch.Tensor) or tuple(disp_init.shape) != (b, 1, h, w):
-            got = tuple(disp_init.shape) if isinstance(disp_init, torch.Tensor) else type(disp_init).__name__
-            raise InputError(f"disp_init: expected low-res disparity of shape {(b, 1, h, w)} "
-                             f"(padded input / factor), got {got}")
-        return disp_init.float()
 
 
 def _validate(c: dict[str, Any]) -> None:
