@@ -1,7 +1,7 @@
 """``cststereo train``: supervised training from a preset or a JSON config."""
 from __future__ import annotations
 
-HELP = "supervised training of a stereo model (presets: sceneflow, tiny-synth)"
+HELP = "supervised training of a stereo model (presets: sceneflow, tiny-synth, their IGEV variants)"
 DESCRIPTION = """\
 Supervised training with the RAFT-Stereo recipe: sequence loss (gamma 0.9), AdamW + one-cycle,
 joint augmentation (rescale, crop, colour jitter, right-view eraser), mixtures of datasets.
@@ -10,6 +10,11 @@ Presets:
   tiny-synth   raft_stereo_tiny on the synthetic 'source' domain, on CPU (the shipped model)
   tiny-wide    fine-tunes tiny-synth on the wide real-like 'source_wide' domain (raft_stereo_tiny-wide)
   sceneflow    raft_stereo on SceneFlow clean+final passes (the authors' recipe, needs a GPU)
+  sceneflow-igev, sceneflow-selective
+               igev_stereo / selective_igev on SceneFlow finalpass (the authors' recipe: BatchNorm2d
+               frozen, smooth-L1 loss on the initial disparity added, GT >= 192 px masked; needs a GPU)
+  tiny-synth-igev, tiny-synth-selective
+               igev_stereo_tiny / selective_igev_tiny with the tiny-synth recipe (see docs/igev.md)
 
 The run directory gets config.json, log.jsonl (and TensorBoard logs when installed),
 last.safetensors (self-describing checkpoint) and trainer_state.pt; --resume continues exactly.
