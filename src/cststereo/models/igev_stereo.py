@@ -123,7 +123,12 @@ class IGEVStereo(StereoModel):
 
     # ------------------------------------------------------------------ stages
     def volume(self, image1: torch.Tensor, image2: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Normalised images -> features, geometry encoding volume and its initial disparity."""
+        """Normalised images -> features, geometry encoding volume and its initial disparity.
+
+        Both images go through the feature network as one batch (faster on CPU). In eval mode, or
+        with ``freeze_bn()`` (the authors' recipe), this equals their two separate calls; with
+        BatchNorm2d in train mode its batch statistics cover both views (theirs: one view each).
+        """
         b = image1.shape[0]
         both = torch.cat([image1, image2], dim=0)
         feats = self.feature(both)  # [x4, x8, x16, x32], each 2B,...
