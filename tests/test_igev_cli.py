@@ -33,7 +33,8 @@ def test_few_step_selftrain_from_the_cli_logs_the_cap_share(tiny_ckpts, name, tm
     rc = main(["selftrain", "--init", tiny_ckpts[name], "--unlabelled", "synthetic", "--data", "preset=target_blur",
                "--data", "n=2", "--data", "size=[48,80]", "--out", str(out), "--no-progress",
                "--set", "steps=2", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=1",
-               "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=2", "--set", "log_every=1"])
+               "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=2", "--set", "log_every=1",
+               "--set", "select=last"])
     assert rc == 0, capsys.readouterr().err
     steps = [r for r in _rows(out) if "loss" in r and r.get("step", 0) >= 1]
     assert steps and all(0.0 <= r["cap_exceed_frac"] <= 1.0 for r in steps)
