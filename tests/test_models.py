@@ -37,7 +37,19 @@ def model(request) -> StereoModel:
     return create_model(request.param).eval()
 
 
-@pytest.fixture(scope="module", params=[n for n in list_models() if n.startswith("raft_stereo")])
+RAFT_NAMES = [n for n in list_models() if n.startswith("raft_stereo")]
+# the heaviest checks (backward, three passes) skip the full-size IGEV models to keep the suite fast on
+# 2 cores; their architecture is the tiny ones' with wider layers, and the parity tests run them forward
+LIGHT_NAMES = [n for n in list_models() if n not in ("igev_stereo", "selective_igev")]
+
+
+@pytest.fixture(scope="module", params=LIGHT_NAMES)
+def light_model(request) -> StereoModel:
+    torch.manual_seed(0)
+    return create_model(request.param).eval()
+
+
+@pytest.fixture(scope="module", params=RAFT_NAMES)
 def raft_model(request) -> StereoModel:
     torch.manual_seed(0)
     return create_model(request.param).eval()
@@ -47,11 +59,18 @@ def _is_crestereo(model) -> bool:
     return model.name.startswith("crestereo")
 
 
+def _is_igev(model) -> bool:
+    return model.name.startswith(("igev_stereo", "selective_igev"))
+
+
 def _trained_parts(model) -> list:
     """Sub-modules of every part of the network that a training loss must reach."""
     if _is_crestereo(model):
         return [model.fnet.conv1, model.update_block.gru, model.update_block.mask, model.self_att_fn,
                 model.cross_att_fn, model.conv_offset_16, model.conv_offset_8]
+    if _is_igev(model):
+        return [model.cnet.conv1, model.feature.conv_stem, model.cost_agg.conv1, model.classifier,
+                model.update_block.gru04, model.spx_gru, model.spx]
     feature_net = model.conv2 if model.shared_backbone else model.fnet
     return [model.cnet.conv1, feature_net, model.update_block.gru08, model.update_block.mask]
 
@@ -106,18 +125,25 @@ def test_output_contract_on_odd_sizes(model):
     assert f == model.factor
     ph, pw = 64 // f, 64 // f  # 35x47 padded to 64x64
     assert [tuple(d.shape) for d in out.aux["disp_lowres_iters"]] == [(2, 1, ph, pw)] * 3
-    assert out.aux["fmap1"].shape == (2, model.config["feature_dim"], ph, pw) == out.aux["fmap2"].shape
+    channels = 96 if _is_igev(model) else model.config["feature_dim"]
+    assert out.aux["fmap1"].shape == (2, channels, ph, pw) == out.aux["fmap2"].shape
     assert out.aux["pad"] == centred_padding(35, 47, 32) == (8, 9, 14, 15)
-    # RAFT-Stereo scales the dot product by 1/sqrt(C); CREStereo's AGCL takes the channel mean
+    # RAFT-Stereo scales the dot product by 1/sqrt(C); CREStereo's AGCL takes the channel mean; IGEV 1
     power = -1.0 if _is_crestereo(model) else -0.5
-    assert out.aux["corr_scale"] == pytest.approx(model.config["feature_dim"] ** power)
+    assert out.aux["corr_scale"] == pytest.approx(1.0 if _is_igev(model) else channels ** power)
+    if _is_igev(model):  # the geometry volume's initial disparity and distribution
+        bins = model.max_disp // 4
+        assert out.aux["init_disp"].shape == (2, 1, ph, pw) and out.aux["init_disp_up"].shape == (2, 1, 35, 47)
+        assert out.aux["disp_prob"].shape == (2, bins, ph, pw)
+        assert torch.allclose(out.aux["disp_prob"].sum(1), torch.ones(2, ph, pw), atol=1e-5)
+        assert 0 <= float(out.aux["init_disp"].min()) and float(out.aux["init_disp"].max()) <= bins - 1
     # full-res prediction after each iteration = convex upsampling of that iteration's low-res one:
     # its mean over the (unpadded) image tracks f * low-res mean closely for every iteration
     assert not torch.allclose(out.disp_iters[0], out.disp_iters[-1])
 
 
 def test_default_iterations_follow_the_mode(model):
-    left, right = pair(1, 32, 32)
+    left, right = pair(2, 32, 32)  # batch 2: IGEV's 1/32 features are 1x1 here, train-mode BN needs 2 values
     saved = (model.train_iters, model.eval_iters)
     model.train_iters, model.eval_iters = 2, 3
     try:
@@ -129,7 +155,8 @@ def test_default_iterations_follow_the_mode(model):
         model.eval()
 
 
-def test_train_mode_same_type_and_gradients_reach_encoders(model):
+def test_train_mode_same_type_and_gradients_reach_encoders(light_model):
+    model = light_model
     left, right = pair(1, 32, 64)
     model.train()
     try:
@@ -137,7 +164,10 @@ def test_train_mode_same_type_and_gradients_reach_encoders(model):
         assert isinstance(out, StereoOutput) and len(out.disp_iters) == model.num_predictions(2)
         assert out.disp.shape == (1, 1, 32, 64) and torch.equal(out.disp, out.disp_iters[-1])
         model.zero_grad(set_to_none=True)
-        sum(d.mean() for d in out.disp_iters).backward()
+        loss = sum(d.mean() for d in out.disp_iters)
+        if _is_igev(model):  # the classifier learns from the init-disparity loss only (iterations start detached)
+            loss = loss + out.aux["init_disp_up"].mean()
+        loss.backward()
         for part in _trained_parts(model):
             grads = [p.grad for p in part.parameters()]
             assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
@@ -193,7 +223,8 @@ def test_bad_inputs_raise_input_error(model):
         model(left * float("nan"), right)
 
 
-def test_disp_init_starts_the_iterations(model):
+def test_disp_init_starts_the_iterations(light_model):
+    model = light_model
     left, right = pair(1, 32, 64)
     f = model.factor
     init = torch.full((1, 1, 32 // f, 64 // f), 2.0)
@@ -202,9 +233,11 @@ def test_disp_init_starts_the_iterations(model):
         model.protocol = "single"
     try:
         with torch.no_grad():
-            zero = model(left, right, iters=1, disp_init=torch.zeros_like(init))
             plain = model(left, right, iters=1)
-            moved = model(left, right, iters=1, disp_init=init)
+            # RAFT-Stereo and CREStereo start from 0, IGEV from the geometry volume's soft-argmax
+            start = plain.aux["init_disp"] if _is_igev(model) else torch.zeros_like(init)
+            zero = model(left, right, iters=1, disp_init=start)
+            moved = model(left, right, iters=1, disp_init=start + init)
     finally:
         if saved is not None:
             model.protocol = saved

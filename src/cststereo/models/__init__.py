@@ -10,6 +10,8 @@ from cststereo.models import raft_stereo as _raft_stereo  # noqa: F401  (registe
 from cststereo.models.raft_stereo import RAFTStereo
 from cststereo.models import crestereo as _crestereo  # noqa: F401  (registers the presets)
 from cststereo.models.crestereo import CREStereo
+from cststereo.models import igev_stereo as _igev_stereo  # noqa: F401  (registers the presets)
+from cststereo.models.igev_stereo import IGEVStereo
 from cststereo.models.checkpoint import (
     load_checkpoint,
     map_raft_stereo_keys,
@@ -20,6 +22,7 @@ from cststereo.models.checkpoint import (
 
 __all__ = [
     "CREStereo",
+    "IGEVStereo",
     "RAFTStereo",
     "StereoModel",
     "centred_padding",

@@ -117,6 +117,11 @@ class StereoModel(nn.Module):
         last ``upsample_iters`` iterations, aux)."""
         raise NotImplementedError
 
+    @staticmethod
+    def _check_init(disp_init: Any, b: int, h: int, w: int) -> torch.Tensor:
+        """``disp_init`` as float32 if it is a B,1,h,w tensor (low-res grid), else InputError."""
+        return check_disp_init(disp_init, b, h, w)
+
     def check_inputs(self, left: Any, right: Any) -> None:
         """Raise :class:`InputError` unless left/right are equal-size float B,3,H,W tensors."""
         for label, img in (("left", left), ("right", right)):

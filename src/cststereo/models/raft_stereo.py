@@ -164,10 +164,6 @@ class RAFTStereo(StereoModel):
                "corr_scale": float(fmap1.shape[1]) ** -0.5}
         return up_iters, aux
 
-    @staticmethod
-    def _check_init(disp_init: torch.Tensor, b: int, h: int, w: int) -> torch.Tensor:
-        return check_disp_init(disp_init, b, h, w)
-
 
 def _validate(c: dict[str, Any]) -> None:
     """Raise ConfigError for option values the architecture cannot build."""
