@@ -58,6 +58,12 @@ def _subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentP
     return parser  # pragma: no cover
 
 
+def _one_line(msg: str) -> str:
+    """A message on one line: the lines of a multi-line one (e.g. a dataset layout) joined."""
+    lines = [x.strip() for x in msg.splitlines() if x.strip()] or [""]
+    return lines[0] + "".join((" " if a.endswith(":") else "; ") + b for a, b in zip(lines, lines[1:]))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
@@ -73,10 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("cststereo: interrupted", file=sys.stderr)
         return 130
-    except (CSTStereoError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+    except (CSTStereoError, FileNotFoundError, IsADirectoryError, NotADirectoryError, FileExistsError,
+            PermissionError) as exc:
         if getattr(args, "debug", False):
             raise
         msg = str(exc) if not isinstance(exc, OSError) or not exc.filename else f"{exc.strerror}: {exc.filename}"
+        msg = _one_line(msg)
         print(f"cststereo {args.command}: error: {msg}", file=sys.stderr)
         return 1
 

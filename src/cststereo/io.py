@@ -140,6 +140,10 @@ def read_pfm(path: PathLike) -> np.ndarray:
         raise FileFormatError(
             f"{p}: truncated PFM data: {width}x{height}x{channels} float32 need {need} bytes, file has {max(have, 0)}"
         )
+    if have - need >= 4:  # room for more values: another sample type, or a header that lies
+        hint = " (8 bytes per value: float64 data? PFM holds float32)" if have == 2 * need else ""
+        raise FileFormatError(f"{p}: PFM data has {have} bytes but {width}x{height}x{channels} float32 need "
+                              f"{need}{hint}")
     data = np.frombuffer(buf, dtype="<f4" if little else ">f4", count=count, offset=pos)
     shape = (height, width, 3) if channels == 3 else (height, width)
     return np.flipud(data.reshape(shape)).astype(np.float32)  # native byte order, top row first
@@ -170,15 +174,66 @@ def write_pfm(path: PathLike, array, little_endian: bool = True) -> None:
 
 _PIL_ERRORS = (OSError, SyntaxError, ValueError, EOFError)
 
+#: largest image (width * height) read before decoding is refused; the environment variable
+#: ``CSTSTEREO_MAX_PIXELS`` changes it (a 100 M pixel RGB image takes 1.2 GB as float32)
+MAX_IMAGE_PIXELS = 100_000_000
+#: deflate (PNG) never expands data more than about 1032:1, so a PNG whose header claims more
+#: pixel bytes than this times the file size cannot hold them (a damaged or forged header)
+_DEFLATE_MAX_RATIO = 1100
+
+
+def max_image_pixels() -> int:
+    """The pixel limit of :func:`read_image` & co.: ``CSTSTEREO_MAX_PIXELS`` or :data:`MAX_IMAGE_PIXELS`."""
+    raw = os.environ.get("CSTSTEREO_MAX_PIXELS", "").strip()
+    if not raw:
+        return MAX_IMAGE_PIXELS
+    try:
+        value = int(float(raw))
+    except ValueError:
+        raise InputError(f"CSTSTEREO_MAX_PIXELS={raw!r} is not a number of pixels") from None
+    if value <= 0:
+        raise InputError(f"CSTSTEREO_MAX_PIXELS={raw!r} must be > 0")
+    return value
+
+
+def _check_image_size(img, p: Path, limit: int) -> None:
+    """Refuse, before decoding, images above ``limit`` pixels and PNGs whose header claims more
+    pixel data than the file can hold."""
+    w, h = img.size
+    if w <= 0 or h <= 0:
+        raise FileFormatError(f"{p}: image header gives an empty size {h}x{w} (HxW)")
+    if w * h > limit:
+        raise FileFormatError(f"{p}: image header claims {h}x{w} (HxW) = {w * h / 1e6:.0f} M pixels, above the "
+                              f"limit of {limit / 1e6:.0f} M pixels (a decompression bomb or a damaged file); "
+                              "set CSTSTEREO_MAX_PIXELS to read larger images")
+    if img.format == "PNG":
+        least = h * (1 + (w + 7) // 8)  # the filtered rows at 1 bit per pixel: the smallest possible data
+        size = p.stat().st_size
+        if least > size * _DEFLATE_MAX_RATIO:
+            raise FileFormatError(f"{p}: PNG header claims {h}x{w} (HxW) pixels, at least {least} bytes of image "
+                                  f"data, which a file of {size} bytes cannot hold (truncated or damaged)")
+
 
 def _open_image(path: PathLike):
-    """A fully decoded PIL image; any decoding problem becomes a :class:`FileFormatError`."""
+    """A fully decoded PIL image; any decoding problem becomes a :class:`FileFormatError`.
+
+    The size in the header is checked (:func:`_check_image_size`) before any pixel is decoded.
+    """
+    import warnings
+
     from PIL import Image
 
     p = _existing(path)
+    limit = max_image_pixels()
     try:
-        img = Image.open(p)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the limit is ours (below)
+            img = Image.open(p)
+        _check_image_size(img, p, limit)
         img.load()
+    except Image.DecompressionBombError as exc:
+        raise FileFormatError(f"{p}: image header claims more than the limit of {limit / 1e6:.0f} M pixels "
+                              f"(a decompression bomb or a damaged file: {exc})") from None
     except _PIL_ERRORS as exc:
         raise FileFormatError(f"{p}: cannot decode image ({type(exc).__name__}: {exc})") from exc
     return img
@@ -267,9 +322,31 @@ def _read_png_disparity(path: Path, scale: float) -> np.ndarray:
     return np.asarray(img).astype(np.float32) / np.float32(scale)
 
 
+def check_npy_size(path: Path) -> None:
+    """Refuse a .npy whose header claims more data than the file holds (before allocating it)."""
+    fmt = np.lib.format
+    with open(path, "rb") as fh:
+        version = fmt.read_magic(fh)
+        reader = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(version)
+        if reader is None:  # a newer format version: np.load checks it itself
+            return
+        shape, _, dtype = reader(fh)
+        offset = fh.tell()
+    if dtype.hasobject:
+        raise FileFormatError(f"{path}: .npy holds Python objects (needs pickle), not a numeric disparity array")
+    need = math.prod(shape) * dtype.itemsize
+    have = path.stat().st_size - offset
+    if need != have:
+        raise FileFormatError(f"{path}: .npy header claims shape {tuple(shape)} of {dtype} ({need} bytes) but "
+                              f"the file holds {have} bytes of data (truncated or damaged)")
+
+
 def _read_npy_disparity(path: Path) -> np.ndarray:
     try:
+        check_npy_size(path)
         arr = np.load(path, allow_pickle=False)
+    except FileFormatError:
+        raise
     except (OSError, ValueError, EOFError) as exc:
         raise FileFormatError(f"{path}: cannot read .npy disparity ({exc})") from exc
     try:
@@ -495,6 +572,7 @@ class MiddleburyCalib:
         return self.baseline * self.focal / (disp + self.doffs)
 
 
+_CALIB_MAX_BYTES = 64 * 1024
 _CALIB_REQUIRED = ("cam0", "doffs", "baseline", "width", "height", "ndisp", "vmin", "vmax")
 
 
@@ -523,8 +601,16 @@ def read_middlebury_calib(path: PathLike) -> MiddleburyCalib:
     :class:`FileFormatError` listing them.
     """
     p = _existing(path)
+    size = p.stat().st_size
+    if size > _CALIB_MAX_BYTES:
+        raise FileFormatError(f"{p}: {size} bytes is too large for a calib.txt (a few hundred bytes of key=value "
+                              "lines); wrong file?")
+    data = p.read_bytes()
+    if b"\0" in data:
+        raise FileFormatError(f"{p}: calib.txt holds NUL bytes: not a plain text file "
+                              "(UTF-16 or binary? save it as ASCII/UTF-8 key=value lines)")
     raw: dict[str, str] = {}
-    for line in p.read_text(errors="replace").splitlines():
+    for line in data.decode("utf-8", errors="replace").splitlines():
         m = re.match(r"\s*([A-Za-z0-9_]+)\s*=\s*(.*?)\s*$", line)
         if m:
             raw[m.group(1)] = m.group(2)
@@ -534,6 +620,12 @@ def read_middlebury_calib(path: PathLike) -> MiddleburyCalib:
     cam0 = _parse_matrix(raw["cam0"], p, "cam0")
     cam1 = _parse_matrix(raw["cam1"], p, "cam1") if "cam1" in raw else None
     num = {k: _calib_number(raw, k, p) for k in _CALIB_REQUIRED if k != "cam0"}
+    for key in ("width", "height", "ndisp"):
+        if not (math.isfinite(num[key]) and num[key] == int(num[key]) and num[key] > 0):
+            raise FileFormatError(f"{p}: {key}={raw[key]!r} must be a positive whole number")
+    for key in ("doffs", "baseline", "vmin", "vmax"):
+        if not math.isfinite(num[key]):
+            raise FileFormatError(f"{p}: {key}={raw[key]!r} must be finite")
     return MiddleburyCalib(
         focal=cam0[0][0], cx=cam0[0][2], cy=cam0[1][2], doffs=num["doffs"], baseline=num["baseline"],
         width=int(num["width"]), height=int(num["height"]), ndisp=int(num["ndisp"]),

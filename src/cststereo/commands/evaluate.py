@@ -45,6 +45,10 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="folder for metrics.json and per-image predictions")
     p.add_argument("--save-predictions", action="store_true", help="write each prediction as PFM into --out")
     p.add_argument("--json", action="store_true", help="print the aggregate as JSON instead of a table")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="leave out the samples that cannot be read (damaged files, sizes that differ ...): "
+                        "each is named on stderr, the count goes into the output; without it the first "
+                        "bad sample is an error")
     add_runtime_args(p)
 
 
@@ -64,6 +68,8 @@ def run(args) -> int:
     kwargs = parse_overrides(args.data)
     if args.root is not None:
         kwargs["root"] = args.root
+    if args.skip_bad:
+        kwargs["skip_bad"] = True
     dataset = build_dataset(args.dataset, **kwargs)
     model = load_model(args)
     facts = checkpoint_facts(args.checkpoint)
@@ -88,6 +94,9 @@ def run(args) -> int:
     result.update(checkpoint=str(args.checkpoint), dataset={"name": args.dataset, **{k: str(v) for k, v in kwargs.items()}},
                   units=units, averaging=averaging)
     result.setdefault("scale", scale)
+    skipped = getattr(dataset, "skipped", None)
+    if skipped is not None:
+        result["skipped"] = [{"name": n, "error": e} for n, e in skipped]
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -102,7 +111,8 @@ def run(args) -> int:
     if args.json:
         print(json.dumps({"benchmark": result["benchmark"], **result["tables"]}, indent=2, default=str))
     else:
-        print(f"{args.dataset}: {len(result['per_image'])} images, metric definition: {result['benchmark']}, "
+        gone = f" ({len(skipped)} bad ones skipped)" if skipped else ""
+        print(f"{args.dataset}: {len(result['per_image'])} images{gone}, metric definition: {result['benchmark']}, "
               f"--scale {scale:g}, {result['seconds_per_image']:.2f} s/image")
         print(format_table(result["tables"]))
         print(f"units: {units}; averaging: {averaging.replace('_', ' ')} (mean of per-image values for "

@@ -93,8 +93,13 @@ def read_valid_mask(path: str | Path, mask_value: int = 255) -> np.ndarray:
     if suffix == ".npy":
         if not p.is_file():
             raise FileFormatError(f"{p}: not found")
+        from cststereo.io import check_npy_size
+
         try:
+            check_npy_size(p)
             arr = np.load(p, allow_pickle=False)
+        except FileFormatError:
+            raise
         except (OSError, ValueError, EOFError) as exc:
             raise FileFormatError(f"{p}: cannot read .npy mask ({exc})") from None
         arr = _drop_channel(arr)

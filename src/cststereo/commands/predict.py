@@ -27,6 +27,9 @@ Examples:
   cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred
   cststereo predict -c runs/cst/best_student.safetensors --left 'data/left/*.png' --right 'data/right/*.png' --out pred --kitti
   cststereo predict -c raft_stereo_tiny-synth --left my_pairs/left --right my_pairs/right --out pred_half --scale 0.5 --confidence
+  cststereo predict -c raftstereo-middlebury.pth --model raft_stereo --left im0.png --right im1.png --out pred_f --corr alt
+(the last on a Middlebury-F-sized pair, about 2000x2900: --corr alt keeps the memory within
+a few GB on a CPU, see the README's high-resolution table)
 """
 
 
@@ -47,6 +50,14 @@ def add_arguments(p) -> None:
     p.add_argument("--confidence", action="store_true",
                    help="also write the w_rc, w_ic and w_soft confidence maps (PFM + PNG)")
     p.add_argument("--scales", default="1.5,1,0.75", help="teacher scales for --confidence (default 1.5,1,0.75)")
+    p.add_argument("--corr", choices=("reg", "alt"), default=None,
+                   help="RAFT-Stereo correlation backend (same weights, same results up to rounding): reg = "
+                        "all-pairs volume (faster, memory grows with H*W*W), alt = on the fly (memory grows "
+                        "with H*W; use it for large images, e.g. Middlebury F); default: the checkpoint's")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip pairs that cannot be read (damaged file, different sizes, too small ...): each "
+                        "is named on stderr and counted; without it the first bad pair is an error and "
+                        "nothing is written")
     add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
                      "train_scale of a self-trained checkpoint, said when used, else 1)")
     add_runtime_args(p)
@@ -92,14 +103,16 @@ def run(args) -> int:
     from cststereo import io
     from cststereo.commands._common import (beyond_range_warning, checkpoint_facts, fmt_size, load_model,
                                             setup_runtime)
-    from cststereo.engine.evaluate import predict, working_size
-    from cststereo.errors import ConfigError, check_same_size
+    from cststereo.engine.evaluate import working_size
+    from cststereo.errors import ConfigError, CSTStereoError, InputError
 
     setup_runtime(args)
     if args.vmax is not None and not args.vmax > 0:
         raise ConfigError(f"--vmax must be > 0 (px), got {args.vmax:g}")
     pairs = _pairs(args.left, args.right)
     model = load_model(args)
+    if args.corr is not None:
+        set_corr(model, args.corr)
     facts = checkpoint_facts(args.checkpoint)
     if args.scale is not None:
         scale = args.scale
@@ -111,53 +124,121 @@ def run(args) -> int:
         scale = 1.0
     rng = facts["disp_range"]
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a folder")
+    created = not out.exists()
     device = torch.device(args.device)
     scales = tuple(float(s) for s in args.scales.split(","))
-    times, names = [], []
+    times, names, skipped = [], [], []
     n_beyond = n_pixels = 0
     run_max = 0.0
-    for lpath, rpath in tqdm(pairs, desc="predict", disable=args.no_progress or len(pairs) == 1):
-        left = torch.from_numpy(io.read_image(lpath, dtype="float32")).permute(2, 0, 1)[None]
-        right = torch.from_numpy(io.read_image(rpath, dtype="float32")).permute(2, 0, 1)[None]
-        check_same_size(f"left image {lpath}", left, f"right image {rpath}", right)
-        left, right = left.to(device), right.to(device)
-        t0 = time.perf_counter()
-        res = predict(model, left, right, iters=args.iters, scale=scale)
-        times.append(time.perf_counter() - t0)
-        disp = res.disp[0, 0].float().cpu().numpy()
-        if rng is not None:
-            work = res.aux.get("disp_work", res.disp)
-            n_beyond += int((work > rng[1]).sum())
-            n_pixels += work.numel()
-        lo, hi = float(np.nanmin(disp)), float(np.nanmax(disp))
-        n_neg = int((disp < 0).sum())
-        disp = np.where(disp < 0, np.float32(0), disp).astype(np.float32)  # the documented rule
-        run_max = max(run_max, float(np.nanmax(disp)) if np.isfinite(disp).any() else 0.0)
-        name = Path(lpath).stem
-        names.append(name)
-        io.write_pfm(out / f"{name}.pfm", disp)
-        if args.kitti:
-            io.write_kitti_disparity(out / f"{name}_kitti.png", disp)
-        if args.confidence:
-            _write_confidence(model, left, right, out, name, scales, args.iters, scale)
-        H, W = disp.shape
-        at = "" if scale == 1 else f", network at {fmt_size(*working_size(H, W, scale))} (--scale {scale:g})"
-        neg = f" ({n_neg} negative pixels written as 0)" if n_neg else ""
-        print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}, {times[-1]:.2f} s")
-    # the PNGs once every pair is predicted: one colour range for the whole run
-    vmax = args.vmax if args.vmax is not None else (run_max if run_max > 0 else 1.0)
-    for name in names:
-        io.write_disparity_png(out / f"{name}.png", io.read_pfm(out / f"{name}.pfm"), vmin=0.0, vmax=vmax,
-                               colorbar=True, label="disparity [px]")
+    written: list[Path] = []
+    try:
+        for lpath, rpath in tqdm(pairs, desc="predict", disable=args.no_progress or len(pairs) == 1):
+            try:
+                left, right = _read_pair(lpath, rpath, device)
+                t0 = time.perf_counter()
+                res = _predict(model, left, right, args.iters, scale)
+            except (CSTStereoError, OSError) as exc:
+                if not args.skip_bad:
+                    raise
+                skipped.append(lpath)
+                print(f"cststereo predict: skipped pair {lpath} / {rpath} ({len(skipped)} so far, --skip-bad): "
+                      f"{exc}", file=sys.stderr)
+                continue
+            times.append(time.perf_counter() - t0)
+            disp = res.disp[0, 0].float().cpu().numpy()
+            if rng is not None:
+                work = res.aux.get("disp_work", res.disp)
+                n_beyond += int((work > rng[1]).sum())
+                n_pixels += work.numel()
+            lo, hi = float(np.nanmin(disp)), float(np.nanmax(disp))
+            n_neg = int((disp < 0).sum())
+            disp = np.where(disp < 0, np.float32(0), disp).astype(np.float32)  # the documented rule
+            run_max = max(run_max, float(np.nanmax(disp)) if np.isfinite(disp).any() else 0.0)
+            name = Path(lpath).stem
+            names.append(name)
+            out.mkdir(parents=True, exist_ok=True)
+            written += [out / f"{name}.pfm", out / f"{name}.png"]
+            io.write_pfm(out / f"{name}.pfm", disp)
+            if args.kitti:
+                written.append(out / f"{name}_kitti.png")
+                io.write_kitti_disparity(written[-1], disp)
+            if args.confidence:
+                written += [out / f"{name}_{k}.{e}" for k in ("w_rc", "w_ic", "w_soft") for e in ("pfm", "png")]
+                _write_confidence(model, left, right, out, name, scales, args.iters, scale)
+            H, W = disp.shape
+            at = "" if scale == 1 else f", network at {fmt_size(*working_size(H, W, scale))} (--scale {scale:g})"
+            neg = f" ({n_neg} negative pixels written as 0)" if n_neg else ""
+            print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}, {times[-1]:.2f} s")
+        if not names:
+            raise InputError(f"all {len(pairs)} pair(s) were skipped as bad (--skip-bad); nothing written")
+        # the PNGs once every pair is predicted: one colour range for the whole run
+        vmax = args.vmax if args.vmax is not None else (run_max if run_max > 0 else 1.0)
+        for name in names:
+            io.write_disparity_png(out / f"{name}.png", io.read_pfm(out / f"{name}.pfm"), vmin=0.0, vmax=vmax,
+                                   colorbar=True, label="disparity [px]")
+    except BaseException:
+        _remove(written, out if created else None)
+        raise
     how = "--vmax" if args.vmax is not None else "the largest disparity of this run; --vmax V fixes it"
     print(f"colour PNGs: disparity 0..{vmax:.1f} px ({how})")
     if len(times) > 1:
         print(f"{len(times)} pairs, mean {sum(times) / len(times):.2f} s per pair")
+    if skipped:
+        print(f"cststereo predict: skipped {len(skipped)} of {len(pairs)} pairs as bad (--skip-bad; reasons above)",
+              file=sys.stderr)
     msg = beyond_range_warning(n_beyond, n_pixels, rng, scale, "predict")
     if msg:
         print(msg, file=sys.stderr)
     return 0
+
+
+def _read_pair(lpath: str, rpath: str, device):
+    """Both images as 1,3,H,W float tensors on ``device``; a one-line error when they cannot pair."""
+    import torch
+
+    from cststereo import io
+    from cststereo.errors import check_same_size
+
+    left = torch.from_numpy(io.read_image(lpath, dtype="float32")).permute(2, 0, 1)[None]
+    right = torch.from_numpy(io.read_image(rpath, dtype="float32")).permute(2, 0, 1)[None]
+    check_same_size(f"left image {lpath}", left, f"right image {rpath}", right)
+    return left.to(device), right.to(device)
+
+
+def _predict(model, left, right, iters, scale):
+    """:func:`cststereo.engine.evaluate.predict`; running out of memory is a one-line error with a remedy."""
+    from cststereo.engine.evaluate import predict
+    from cststereo.errors import InputError
+
+    try:
+        return predict(model, left, right, iters=iters, scale=scale)
+    except (RuntimeError, MemoryError) as exc:
+        text = str(exc)
+        if not isinstance(exc, MemoryError) and "alloc" not in text.lower() and "out of memory" not in text.lower():
+            raise
+        H, W = left.shape[-2:]
+        raise InputError(f"out of memory predicting a {H}x{W} (HxW) pair ({text.splitlines()[0] if text else exc!r}); "
+                         "try --corr alt (memory grows with H*W, not H*W*W) or a smaller --scale") from None
+
+
+def _remove(paths, folder) -> None:
+    """Delete what a failed run wrote: ``paths`` and ``folder`` when it was created and is now empty."""
+    for q in paths:
+        q.unlink(missing_ok=True)
+    if folder is not None and folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
+
+
+def set_corr(model, corr: str) -> None:
+    """Switch ``model`` to correlation backend ``corr``; a one-line error for models without one."""
+    from cststereo.errors import ConfigError
+
+    if not hasattr(model, "corr_implementation"):
+        raise ConfigError(f"--corr {corr}: model {getattr(model, 'name', '') or type(model).__name__!r} has no "
+                          "correlation backend to choose")
+    model.corr_implementation = corr
 
 
 def _write_confidence(model, left, right, out, name, scales, iters, scale: float = 1.0) -> None:

@@ -45,6 +45,9 @@ def add_arguments(p) -> None:
                    help="override a config value (dotted for nesting); repeatable")
     add_scale_arg(p, "sets the scale option of the unlabelled datasets (as --data scale=S); the "
                      "checkpoints remember it (train_scale) and predict then uses it by default")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="leave out the unlabelled pairs that cannot be read (each named on stderr and counted; "
+                        "sets skip_bad=true on the datasets, kept in the run's config)")
     add_run_args(p)
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     add_runtime_args(p)
@@ -105,6 +108,9 @@ def run(args) -> int:
     cfg = replace(cfg, overrides)
     if args.scale is not None and not args.unlabelled:  # the datasets of --preset / --config / the run
         cfg = replace(cfg, {"datasets": _with_scale(cfg.datasets, args.scale)})
+    if args.skip_bad:
+        cfg = replace(cfg, {"datasets": [{"name": d.name, "kwargs": {**d.kwargs, "skip_bad": True},
+                                          "weight": d.weight} for d in cfg.datasets]})
     C.check_device(cfg.device, option="device")
     if args.print_config:
         print(json.dumps(to_dict(cfg), indent=2))

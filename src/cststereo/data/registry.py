@@ -41,15 +41,26 @@ def list_datasets() -> dict[str, str]:
 
 
 def build_dataset(name: str, **kwargs):
-    """Build the dataset registered as ``name`` (e.g. ``build_dataset("kitti2015", root=...)``)."""
+    """Build the dataset registered as ``name`` (e.g. ``build_dataset("kitti2015", root=...)``).
+
+    ``skip_bad=True`` (any dataset) leaves out the samples that cannot be read, naming each on
+    stderr (:class:`cststereo.data.skipbad.SkipBad`)."""
     _ensure_loaded()
     if name not in _DATASETS:
         known = ", ".join(sorted(_DATASETS))
         raise ConfigError(f"unknown dataset {name!r}; known datasets: {known}")
     fn = _DATASETS[name]
+    kwargs = dict(kwargs)
+    skip_bad = kwargs.pop("skip_bad", False)
+    if not isinstance(skip_bad, bool):
+        raise ConfigError(f"skip_bad must be true or false, got {skip_bad!r}")
     missing = _check_options(name, fn, kwargs)
     if missing == ["root"]:  # the reader says what its root folder must hold
         kwargs = {**kwargs, "root": None}
+    if skip_bad:  # every sample read once; the unreadable ones left out, named and counted
+        from cststereo.data.skipbad import SkipBad
+
+        return SkipBad(fn(**kwargs), name)
     return fn(**kwargs)
 
 
