@@ -44,6 +44,96 @@ def make_norm(kind: str, channels: int, groups: int) -> nn.Module:
     raise ConfigError(f"unknown norm {kind!r}; choose one of {', '.join(NORMS)}")
 
 
+def lean(x: torch.Tensor) -> bool:
+    """True when a block may compute in place to save memory: no autograd graph is being built
+    (``torch.no_grad``/inference, e.g. ``predict`` on a Middlebury-F-sized pair)."""
+    return not torch.is_grad_enabled()
+
+
+def norm_(norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``norm(x)`` written into ``x`` when the layer allows it (instance norm, eval-mode batch norm,
+    identity), else ``norm(x)``; for inference on a tensor nobody else holds (no second copy of a
+    full-resolution feature map)."""
+    if isinstance(norm, InstanceNorm2d):
+        flat = x.view(x.shape[0], x.shape[1], -1)
+        var, mean = torch.var_mean(flat, dim=2, unbiased=False, keepdim=True)
+        flat.sub_(mean).mul_(torch.rsqrt(var + norm.eps))
+        return x
+    if isinstance(norm, nn.BatchNorm2d) and not norm.training and norm.running_var is not None:
+        scale = torch.rsqrt(norm.running_var + norm.eps)
+        if norm.weight is not None:
+            scale = scale * norm.weight
+        shift = -norm.running_mean * scale
+        if norm.bias is not None:
+            shift = shift + norm.bias
+        return x.mul_(scale.view(1, -1, 1, 1)).add_(shift.view(1, -1, 1, 1))
+    if isinstance(norm, nn.Identity):
+        return x
+    return norm(x)
+
+
+#: a lean convolution computes at most about this many output values at a time
+LEAN_CHUNK = 1 << 22
+
+
+def conv_rows(conv: nn.Conv2d, x: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
+    """``conv(x)`` computed a band of output rows at a time into one output tensor.
+
+    The same values (each band sees exactly the input rows, and zero rows at the image's top and
+    bottom, that the whole convolution would), but the convolution's own work buffers (im2col,
+    reordered copies) are those of one band instead of the whole map. For inference on large
+    images; small maps are convolved in one call.
+    """
+    chunk = LEAN_CHUNK if chunk is None else chunk
+    if conv.groups != 1 or conv.dilation != (1, 1) or isinstance(conv.padding, str) or conv.padding_mode != "zeros":
+        return conv(x)
+    b, _, h, w = x.shape
+    (kh, _), (sh, _), (ph, pw) = conv.kernel_size, conv.stride, conv.padding
+    out_h = (h + 2 * ph - kh) // sh + 1
+    out_w = (w + 2 * pw - conv.kernel_size[1]) // conv.stride[1] + 1
+    rows = max(1, chunk // max(1, b * conv.out_channels * out_w))
+    if rows >= out_h:
+        return conv(x)
+    out = x.new_empty(b, conv.out_channels, out_h, out_w)
+    for o0 in range(0, out_h, rows):
+        o1 = min(out_h, o0 + rows)
+        top, bottom = o0 * sh - ph, (o1 - 1) * sh - ph + kh  # input rows [top, bottom) incl. padding
+        band = x[:, :, max(top, 0):min(bottom, h)]
+        if top < 0 or bottom > h:
+            band = F.pad(band, (0, 0, max(0, -top), max(0, bottom - h)))
+        out[:, :, o0:o1] = F.conv2d(band, conv.weight, conv.bias, stride=conv.stride, padding=(0, pw))
+    return out
+
+
+def conv_rows_(conv: nn.Conv2d, x: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
+    """``conv(x)`` written over ``x`` band by band (a stride-1 'same' convolution with as many
+    output as input channels; others go to :func:`conv_rows`). ``x`` must be the caller's own.
+
+    Each band reads the input rows it needs: rows above it were overwritten already, so the
+    ``padding`` rows just above the band are kept aside before the band is written. The same
+    values as ``conv(x)``; no second full-size map.
+    """
+    chunk = LEAN_CHUNK if chunk is None else chunk
+    b, c, h, w = x.shape
+    (kh, kw), (ph, pw) = conv.kernel_size, (-1, -1) if isinstance(conv.padding, str) else conv.padding
+    if (conv.stride != (1, 1) or conv.dilation != (1, 1) or conv.groups != 1 or conv.padding_mode != "zeros"
+            or conv.in_channels != conv.out_channels or (kh, kw) != (2 * ph + 1, 2 * pw + 1)):
+        return conv_rows(conv, x, chunk)
+    rows = max(ph, 1, chunk // max(1, b * c * w))
+    if rows >= h:
+        return x.copy_(conv(x))
+    above = x.new_zeros(b, c, ph, w)  # the original rows just above the current band
+    for o0 in range(0, h, rows):
+        o1 = min(h, o0 + rows)
+        parts = [above, x[:, :, o0:min(o1 + ph, h)]]
+        if o1 + ph > h:
+            parts.append(x.new_zeros(b, c, o1 + ph - h, w))
+        result = F.conv2d(torch.cat(parts, dim=2), conv.weight, conv.bias, padding=(0, pw))
+        above = x[:, :, o1 - ph:o1].clone()
+        x[:, :, o0:o1] = result
+    return x
+
+
 def init_encoder_weights(module: nn.Module) -> None:
     """Kaiming-normal (fan_out, relu) convs; norm scale 1, shift 0 (the authors' encoder init)."""
     for m in module.modules():
@@ -78,6 +168,11 @@ class ResidualBlock(nn.Module):
                                             self.norm3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # B,Cin,H,W -> B,C,H/s,W/s
+        if lean(x):  # the same values in place: 2 feature maps alive at the peak instead of 4-5
+            y = norm_(self.norm1, conv_rows(self.conv1, x)).relu_()
+            y = norm_(self.norm2, conv_rows_(self.conv2, y)).relu_()
+            skip = x if self.downsample is None else norm_(self.norm3, conv_rows(self.downsample[0], x))
+            return y.add_(skip).relu_()
         y = self.relu(self.norm1(self.conv1(x)))
         y = self.relu(self.norm2(self.conv2(y)))
         if self.downsample is not None:
@@ -103,6 +198,11 @@ class _Trunk(nn.Module):
         self.layer3 = _stage(w2, w3, norm=norm, stride=1 + (downsample > 0))
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:  # B,3,H,W -> B,w3,H/f,W/f
+        if lean(x):  # block by block, so that only the current block's input stays alive
+            x = norm_(self.norm1, conv_rows(self.conv1, x)).relu_()
+            for block in (*self.layer1, *self.layer2, *self.layer3):
+                x = block(x)
+            return x
         x = self.relu1(self.norm1(self.conv1(x)))
         return self.layer3(self.layer2(self.layer1(x)))
 

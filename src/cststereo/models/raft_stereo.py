@@ -19,7 +19,7 @@ from torch import nn
 
 from cststereo.errors import ConfigError, InputError
 from cststereo.models.base import StereoModel
-from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock
+from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock, lean
 from cststereo.models.corr import CORR_IMPLEMENTATIONS
 from cststereo.models.registry import check_overrides, register_model
 from cststereo.models.update import BasicMultiUpdateBlock
@@ -118,7 +118,18 @@ class RAFTStereo(StereoModel):
     def encode(self, image1: torch.Tensor, image2: torch.Tensor):
         """Normalised images B,3,H,W -> (hidden states, context zqr biases, fmap1, fmap2)."""
         n = self.n_gru_layers
-        if self.shared_backbone:
+        if lean(image1) and not self.training:  # inference: one image at a time through the encoders
+            # (half the memory; in eval mode every norm is per image or fixed: the same values)
+            if self.shared_backbone:
+                trunk1 = self.cnet.trunk(image1)
+                heads, fmap1 = self.cnet.heads(trunk1, n), self.conv2(trunk1)
+                del trunk1
+                fmap2 = self.conv2(self.cnet.trunk(image2))
+            else:
+                heads = self.cnet.heads(self.cnet.trunk(image1), n)
+                fmap1 = self.fnet(image1)
+                fmap2 = self.fnet(image2)
+        elif self.shared_backbone:
             both = self.cnet.trunk(torch.cat([image1, image2], dim=0))  # 2B,w3,h,w
             heads = self.cnet.heads(both[: image1.shape[0]], n)
             fmap1, fmap2 = self.conv2(both).chunk(2, dim=0)  # B,D,h,w each
