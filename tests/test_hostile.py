@@ -423,3 +423,32 @@ def test_hostile_checkpoints(tmp_path, capsys, tiny_ckpt, case):
     if case != "other_model":
         assert path.name in line
     assert not (tmp_path / "pred").exists()
+
+
+def test_hostile_selftrain_bad_images_leave_no_run_behind(tmp_path, capsys):
+    root = _pair_dir(tmp_path / "u", names=("a", "b"))
+    for n in ("a", "b"):
+        (root / "right" / f"{n}.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    out = tmp_path / "run"
+    argv = ["selftrain", "--init", SHIPPED, "--unlabelled", "folder", "--root", str(root), "--out", str(out),
+            "--set", "steps=1", "--set", "ema_every=never", "--set", "crop=[32,64]", "--no-progress", "--threads", "1"]
+    _one_line_error(capsys, main(argv), "right/", "cannot decode")
+    assert not out.exists()
+    rc = main(argv + ["--skip-bad"])  # each skip logged, then one error line: nothing is left
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and [ln.split(" (")[0] for ln in lines[:2]] == ["cststereo: folder: skipped sample a",
+                                                                    "cststereo: folder: skipped sample b"]
+    assert lines[-1].startswith("cststereo selftrain: error: folder: all 2 samples are bad") and len(lines) == 4
+    assert not out.exists()
+
+
+def test_hostile_label_of_another_size(tmp_path, capsys):
+    root = _pair_dir(tmp_path / "f", names=("a", "b"))
+    (root / "disp").mkdir()
+    io.write_pfm(root / "disp" / "a.pfm", np.full((H, W), 3.0, np.float32))
+    io.write_pfm(root / "disp" / "b.pfm", np.full((H // 2, W), 3.0, np.float32))
+    argv = ["evaluate", "-c", SHIPPED, "--dataset", "folder", "--root", str(root), "--iters", "1", "--no-progress"]
+    _one_line_error(capsys, main(argv), "disp/b.pfm is 32x96", "left/b.png is 64x96")
+    assert main(argv + ["--skip-bad", "--json"]) == 0
+    cap = capsys.readouterr()
+    assert "skipped sample b" in cap.err and json.loads(cap.out)["benchmark"] == "plain"
