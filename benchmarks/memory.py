@@ -8,7 +8,8 @@ size (random texture, the right view shifted by 40 px) with a random-weight chec
 ``--model`` (seed 0; the weights do not change memory or time). The peak resident set size is the
 child's ``ru_maxrss`` (``os.wait4``): everything the command needs, Python, torch, the model, image
 reading and the written outputs included. ``time`` is the network's forward time printed by
-``predict``; ``wall`` the whole command. Sizes run smallest first, reg before alt (the machine
+``predict``, ``wall`` the whole command's, ``cpu`` its CPU time (user + system; on a machine
+shared with other work this is the stable figure, the wall times grow with the load). Sizes run smallest first, reg before alt (the machine
 must have the memory of the largest reg run).
 
 Memory grows with the iterations only by the kept per-iteration disparities (``disp_iters``, one
@@ -73,7 +74,7 @@ def run_one(ckpt: Path, left: Path, right: Path, corr: str, iters: int, threads:
         raise SystemExit(f"predict failed ({code}):\n{text}")
     m = re.search(r", ([0-9.]+) s\n", text)
     return {"peak_rss_gb": usage.ru_maxrss * 1024 / 1e9, "time_s": float(m.group(1)) if m else None,
-            "wall_s": wall}
+            "wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime}
 
 
 def main(argv=None) -> int:
@@ -95,14 +96,16 @@ def main(argv=None) -> int:
         ckpt = make_checkpoint(tmp, opts.model)
         print(f"{opts.model} (random weights), {opts.iters} iterations, {opts.threads} thread(s), "
               f"one fresh process per row")
-        print(f"| size (HxW) | corr | peak RSS | network time | whole command |\n|---|---|---|---|---|")
+        print("| size (HxW) | corr | peak RSS | network time (wall) | whole command (wall) | whole command (CPU) |\n"
+              "|---|---|---|---|---|---|")
         for h, w in sizes:
             left, right = make_pair(tmp, h, w)
             for corr in corrs:
                 r = run_one(ckpt, left, right, corr, opts.iters, opts.threads, tmp / f"out_{h}_{corr}")
                 rows.append({"size": [h, w], "corr": corr, "iters": opts.iters, "threads": opts.threads, **r})
                 t = f"{r['time_s']:.1f} s" if r["time_s"] is not None else "?"
-                print(f"| {h}x{w} | {corr} | {r['peak_rss_gb']:.2f} GB | {t} | {r['wall_s']:.1f} s |", flush=True)
+                print(f"| {h}x{w} | {corr} | {r['peak_rss_gb']:.2f} GB | {t} | {r['wall_s']:.1f} s | "
+                      f"{r['cpu_s']:.1f} s |", flush=True)
     if opts.json:
         Path(opts.json).write_text(json.dumps({"model": opts.model, "rows": rows}, indent=2))
     return 0

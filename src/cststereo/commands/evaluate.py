@@ -7,7 +7,8 @@ Evaluate a checkpoint on any registered dataset with that benchmark's own mask a
 KITTI D1 on all and non-occluded pixels (pooled), Middlebury bad-2 on non-occluded pixels,
 ETH3D bad-1 on non-occluded pixels, SceneFlow EPE (|d| < 192). Other datasets (folder,
 synthetic, motorcycle) get EPE, D1, bad-1..4 and RMSE on the valid mask (and on nocc where known).
-Writes per-image JSON and an aggregate table with --out.
+Writes per-image JSON and an aggregate table with --out. A sample that cannot be read is an
+error; with --skip-bad it is left out, named on stderr and listed under "skipped" in the JSON.
 
 Examples:
   cststereo evaluate -c raft_stereo_tiny-synth --dataset motorcycle --data scale=0.5

@@ -22,14 +22,16 @@ network's working scale) lies above the range the model was trained on, where kn
 
 --left/--right take a file each, a folder each or quoted globs; pairs are matched by name: the
 same file stem, or stems that differ only in _L/_R, left/right, im0/im1 or view1/view5.
+A pair that cannot be read (damaged file, sizes that differ) is an error and the outputs of
+the run are removed again; --skip-bad instead names it on stderr, counts it and goes on.
+Large pairs (Middlebury F, about 2000x2900): --corr alt keeps the peak memory within about
+6 GB on a CPU (see the README's high-resolution table).
 
 Examples:
   cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred
   cststereo predict -c runs/cst/best_student.safetensors --left 'data/left/*.png' --right 'data/right/*.png' --out pred --kitti
   cststereo predict -c raft_stereo_tiny-synth --left my_pairs/left --right my_pairs/right --out pred_half --scale 0.5 --confidence
   cststereo predict -c raftstereo-middlebury.pth --model raft_stereo --left im0.png --right im1.png --out pred_f --corr alt
-(the last on a Middlebury-F-sized pair, about 2000x2900: --corr alt keeps the memory within
-a few GB on a CPU, see the README's high-resolution table)
 """
 
 
