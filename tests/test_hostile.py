@@ -452,3 +452,15 @@ def test_hostile_label_of_another_size(tmp_path, capsys):
     assert main(argv + ["--skip-bad", "--json"]) == 0
     cap = capsys.readouterr()
     assert "skipped sample b" in cap.err and json.loads(cap.out)["benchmark"] == "plain"
+
+
+def test_hostile_pfm_and_npy_pixel_limit(tmp_path, monkeypatch):
+    io.write_pfm(tmp_path / "d.pfm", np.ones((40, 50), np.float32))
+    np.save(tmp_path / "d.npy", np.ones((40, 50), np.float32))
+    monkeypatch.setenv("CSTSTEREO_MAX_PIXELS", "1999")
+    for name in ("d.pfm", "d.npy"):
+        with pytest.raises(FileFormatError, match=r"40x50 \(HxW\).*CSTSTEREO_MAX_PIXELS"):
+            io.read_disparity(tmp_path / name)
+    monkeypatch.setenv("CSTSTEREO_MAX_PIXELS", "2000")
+    for name in ("d.pfm", "d.npy"):
+        assert io.read_disparity(tmp_path / name)[0].shape == (40, 50)

@@ -75,6 +75,7 @@ def _as_2d(name: str, array) -> np.ndarray:
 # PFM
 
 _WS = b" \t\r\n\v\f"
+_PFM_HEADER_BYTES = 4096  # the header (4 tokens of at most 64 bytes each and whitespace) is read first
 
 
 def _pfm_tokens(buf: bytes, count: int, path: Path) -> tuple[list[bytes], int]:
@@ -97,8 +98,9 @@ def _pfm_tokens(buf: bytes, count: int, path: Path) -> tuple[list[bytes], int]:
     return tokens, pos
 
 
-def _pfm_header(buf: bytes, path: Path) -> tuple[int, int, int, bool, int]:
-    """Parse a PFM header: (channels, width, height, little_endian, data offset)."""
+def _pfm_header(buf: bytes, path: Path, total: int | None = None) -> tuple[int, int, int, bool, int]:
+    """Parse a PFM header from the file's first bytes ``buf`` (``total``: the file size, default
+    ``len(buf)``): (channels, width, height, little_endian, data offset)."""
     if not buf.startswith((b"PF", b"Pf")):
         raise FileFormatError(f"{path}: not a PFM file (first bytes {buf[:2]!r}, expected b'PF' or b'Pf')")
     (magic, w_tok, h_tok, s_tok), pos = _pfm_tokens(buf, 4, path)
@@ -119,7 +121,8 @@ def _pfm_header(buf: bytes, path: Path) -> tuple[int, int, int, bool, int]:
         raise FileFormatError(f"{path}: bad PFM header: scale {scale} must be non-zero (its sign gives the endianness)")
     # one whitespace byte ends the header; "\r\n" counts as one when the data size then fits exactly
     need = width * height * channels * 4
-    pos += 2 if buf[pos:pos + 2] == b"\r\n" and len(buf) - pos - 2 == need else 1
+    total = len(buf) if total is None else total
+    pos += 2 if buf[pos:pos + 2] == b"\r\n" and total - pos - 2 == need else 1
     return channels, width, height, scale < 0, pos
 
 
@@ -131,11 +134,13 @@ def read_pfm(path: PathLike) -> np.ndarray:
     Raises :class:`FileFormatError` for a bad header or truncated data.
     """
     p = _existing(path)
-    buf = p.read_bytes()
-    channels, width, height, little, pos = _pfm_header(buf, p)
+    total = p.stat().st_size
+    with open(p, "rb") as fh:
+        head = fh.read(_PFM_HEADER_BYTES)
+    channels, width, height, little, pos = _pfm_header(head, p, total)
     count = width * height * channels
     need = count * 4
-    have = len(buf) - pos
+    have = total - pos
     if have < need:
         raise FileFormatError(
             f"{p}: truncated PFM data: {width}x{height}x{channels} float32 need {need} bytes, file has {max(have, 0)}"
@@ -144,6 +149,13 @@ def read_pfm(path: PathLike) -> np.ndarray:
         hint = " (8 bytes per value: float64 data? PFM holds float32)" if have == 2 * need else ""
         raise FileFormatError(f"{p}: PFM data has {have} bytes but {width}x{height}x{channels} float32 need "
                               f"{need}{hint}")
+    limit = max_image_pixels()
+    if width * height > limit:
+        raise FileFormatError(f"{p}: PFM of {height}x{width} (HxW) = {width * height / 1e6:.0f} M pixels is above "
+                              f"the limit of {limit / 1e6:.0f} M pixels; set CSTSTEREO_MAX_PIXELS to read it")
+    buf = p.read_bytes()
+    if len(buf) != total:
+        raise FileFormatError(f"{p}: the file changed while it was read")
     data = np.frombuffer(buf, dtype="<f4" if little else ">f4", count=count, offset=pos)
     shape = (height, width, 3) if channels == 3 else (height, width)
     return np.flipud(data.reshape(shape)).astype(np.float32)  # native byte order, top row first
@@ -339,6 +351,11 @@ def check_npy_size(path: Path) -> None:
     if need != have:
         raise FileFormatError(f"{path}: .npy header claims shape {tuple(shape)} of {dtype} ({need} bytes) but "
                               f"the file holds {have} bytes of data (truncated or damaged)")
+    limit = max_image_pixels()
+    if len(shape) >= 2 and shape[-1] * shape[-2] > limit:
+        raise FileFormatError(f"{path}: .npy of {shape[-2]}x{shape[-1]} (HxW) = {shape[-1] * shape[-2] / 1e6:.0f} "
+                              f"M pixels is above the limit of {limit / 1e6:.0f} M pixels; set CSTSTEREO_MAX_PIXELS "
+                              "to read it")
 
 
 def _read_npy_disparity(path: Path) -> np.ndarray:
