@@ -98,3 +98,18 @@ def test_highres_out_of_memory_is_one_line_with_the_remedy(tmp_path, capsys, mon
     assert rc == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert "out of memory predicting a 64x96 (HxW) pair" in err and "--corr alt" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_highres_keep_iters_off_upsamples_only_the_last_iteration():
+    torch.manual_seed(0)
+    model = create_model("raft_stereo_tiny").eval()
+    left, right = torch.rand(1, 3, 64, 96) * 255, torch.rand(1, 3, 64, 96) * 255
+    with torch.no_grad():
+        full = model(left, right, iters=4)
+        model.keep_iters = False
+        last = model(left, right, iters=4)
+        assert len(full.disp_iters) == 4 and len(last.disp_iters) == 1
+        assert len(last.aux["disp_lowres_iters"]) == 4
+        torch.testing.assert_close(last.disp, full.disp, rtol=0, atol=1e-6)
+        model.train()  # training (the loss needs every iteration) ignores it
+        assert len(model(left, right, iters=4).disp_iters) == 4

@@ -115,6 +115,8 @@ def run(args) -> int:
     model = load_model(args)
     if args.corr is not None:
         set_corr(model, args.corr)
+    if not args.confidence and hasattr(model, "keep_iters"):
+        model.keep_iters = False  # only the final disparity is written: upsample only the last iteration
     facts = checkpoint_facts(args.checkpoint)
     if args.scale is not None:
         scale = args.scale

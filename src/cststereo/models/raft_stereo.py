@@ -61,6 +61,10 @@ class RAFTStereo(StereoModel):
     """
 
     name = "raft_stereo"
+    #: False: in eval mode without autograd only the LAST iteration is upsampled to full size
+    #: (``disp_iters`` then holds just the final disparity; the low-res ones are all kept). What
+    #: ``predict`` uses when nothing needs every iteration: 23 MB less per iteration at 2000x2900.
+    keep_iters = True
 
     def __init__(self, *, hidden_dims: Sequence[int] = (128, 128, 128), corr_implementation: str = "reg",
                  shared_backbone: bool = False, corr_levels: int = 4, corr_radius: int = 4,
@@ -154,7 +158,8 @@ class RAFTStereo(StereoModel):
         if disp_init is not None:
             coords1 = coords1 - self._check_init(disp_init, b, h, w)
         flow_iters, up_iters = [], []
-        for _ in range(iters):
+        every = self.keep_iters or self.training or torch.is_grad_enabled()
+        for i in range(iters):
             coords1 = coords1.detach()
             corr = corr_fn(coords1)  # B,L*(2r+1),h,w
             flow = coords1 - coords0  # B,1,h,w, negative disparity
@@ -166,7 +171,8 @@ class RAFTStereo(StereoModel):
             coords1 = coords1 + delta
             flow = coords1 - coords0
             flow_iters.append(-flow)
-            up_iters.append(-convex_upsample(flow, mask, self.factor))
+            if every or i == iters - 1:
+                up_iters.append(-convex_upsample(flow, mask, self.factor))
         aux = {"disp_lowres_iters": flow_iters, "factor": self.factor, "fmap1": fmap1, "fmap2": fmap2,
                "corr_scale": float(fmap1.shape[1]) ** -0.5}
         return up_iters, aux
