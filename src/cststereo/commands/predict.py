@@ -1,7 +1,7 @@
 """``cststereo predict``: disparity (and confidence) for a pair or for folders of pairs."""
 from __future__ import annotations
 
-HELP = "predict disparity for a stereo pair or folders/globs of pairs (PFM + colour PNG)"
+HELP = "predict disparity for a stereo pair or folders/globs of pairs (PFM + colour PNG; depth and PLY with --calib)"
 DESCRIPTION = """\
 Predict the left view's disparity for rectified stereo pairs. For each pair writes
 <name>.pfm (float disparity in pixels), <name>.png (colourised, with a colour bar giving the
@@ -24,13 +24,26 @@ network's working scale) lies above the range the model was trained on, where kn
 same file stem, or stems that differ only in _L/_R, left/right, im0/im1 or view1/view5.
 A pair that cannot be read (damaged file, sizes that differ) is an error and the outputs of
 the run are removed again; --skip-bad instead names it on stderr, counts it and goes on.
-Large pairs (Middlebury F, about 2000x2900): --corr alt keeps the peak memory within about
-6 GB on a CPU (see the README's high-resolution table).
+Large pairs (Middlebury F, about 2000x2900): --corr alt keeps the peak memory within 8 GB on
+a CPU (see the README's high-resolution table).
+
+Depth: --calib FILE (Middlebury/ETH3D calib.txt, KITTI calib_cam_to_cam.txt or a P2:/P3: file;
+a folder: <name>.txt per pair, KITTI 000000_10.png -> 000000.txt) or --focal F (px) --baseline B
+(metres) [--doffs D (px)] also writes <name>_depth.pfm (metres, +inf = unknown) and
+<name>_depth_mm.png (uint16 millimetres, 0 = unknown) with depth = f * B / (d + doffs); unknown
+where d <= 0 or, with --min-confidence C, where the CST confidence w_soft is below C. --ply writes
+<name>.ply, a binary coloured point cloud in metres (left camera: x right, y down, z forward)
+with the w_soft confidence as a vertex property (MeshLab, Open3D, CloudCompare). A calibration
+for another image size (calib.txt width/height, KITTI S_rect_02) is rescaled to the image (fx,
+cx, doffs by the width ratio, fy, cy by the height ratio; a note says so); --scale needs nothing:
+the disparities come back in the input image's pixels.
 
 Examples:
   cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred
   cststereo predict -c runs/cst/best_student.safetensors --left 'data/left/*.png' --right 'data/right/*.png' --out pred --kitti
   cststereo predict -c raft_stereo_tiny-synth --left my_pairs/left --right my_pairs/right --out pred_half --scale 0.5 --confidence
+  cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred_depth --calib calib.txt --ply --min-confidence 0.5
+  cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred_depth --focal 721.5 --baseline 0.54
   cststereo predict -c raftstereo-middlebury.pth --model raft_stereo --left im0.png --right im1.png --out pred_f --corr alt
 """
 
@@ -62,6 +75,20 @@ def add_arguments(p) -> None:
                         "nothing is written")
     add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
                      "train_scale of a self-trained checkpoint, said when used, else 1)")
+    g = p.add_argument_group("depth and point clouds (see 'Depth' above)")
+    g.add_argument("--calib", default=None, metavar="FILE",
+                   help="calibration: Middlebury/ETH3D calib.txt, KITTI calib_cam_to_cam.txt or a P2:/P3: file, "
+                        "or a folder holding one <name>.txt per pair; writes <name>_depth.pfm (m) and "
+                        "<name>_depth_mm.png (uint16 mm)")
+    g.add_argument("--focal", type=float, default=None, metavar="F", help="focal length in px (instead of --calib)")
+    g.add_argument("--baseline", type=float, default=None, metavar="B", help="baseline in metres (with --focal)")
+    g.add_argument("--doffs", type=float, default=None, metavar="D",
+                   help="cx_right - cx_left in px (with --focal; default 0)")
+    g.add_argument("--min-confidence", type=float, default=None, metavar="C",
+                   help="depth unknown where the CST confidence w_soft (0..1) is below C")
+    g.add_argument("--ply", action="store_true",
+                   help="also write <name>.ply: binary coloured point cloud (m) with a 'confidence' (w_soft) "
+                        "vertex property")
     add_runtime_args(p)
 
 
@@ -112,11 +139,12 @@ def run(args) -> int:
     if args.vmax is not None and not args.vmax > 0:
         raise ConfigError(f"--vmax must be > 0 (px), got {args.vmax:g}")
     pairs = _pairs(args.left, args.right)
+    calib_of = _calibration_source(args)
     model = load_model(args)
     if args.corr is not None:
         set_corr(model, args.corr)
-    if not args.confidence and hasattr(model, "keep_iters"):
-        model.keep_iters = False  # only the final disparity is written: upsample only the last iteration
+    if not (args.confidence or args.ply or args.min_confidence is not None) and hasattr(model, "keep_iters"):
+        model.keep_iters = False  # nothing needs every iteration: upsample only the last one
     facts = checkpoint_facts(args.checkpoint)
     if args.scale is not None:
         scale = args.scale
@@ -168,13 +196,19 @@ def run(args) -> int:
             if args.kitti:
                 written.append(out / f"{name}_kitti.png")
                 io.write_kitti_disparity(written[-1], disp)
-            if args.confidence:
-                written += [out / f"{name}_{k}.{e}" for k in ("w_rc", "w_ic", "w_soft") for e in ("pfm", "png")]
-                _write_confidence(model, left, right, out, name, scales, args.iters, scale)
+            conf = None
+            if args.confidence or args.ply or args.min_confidence is not None:
+                conf = _confidence_maps(model, left, right, scales, args.iters, scale)
+                if args.confidence:
+                    written += [out / f"{name}_{k}.{e}" for k in conf for e in ("pfm", "png")]
+                    _write_confidence(conf, out, name)
             H, W = disp.shape
             at = "" if scale == 1 else f", network at {fmt_size(*working_size(H, W, scale))} (--scale {scale:g})"
             neg = f" ({n_neg} negative pixels written as 0)" if n_neg else ""
             print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}, {times[-1]:.2f} s")
+            if calib_of is not None:
+                written += [out / f"{name}_depth.pfm", out / f"{name}_depth_mm.png", out / f"{name}.ply"]
+                _write_depth(args, calib_of(lpath, H, W), disp, conf, left, out, name)
         if not names:
             raise InputError(f"all {len(pairs)} pair(s) were skipped as bad (--skip-bad); nothing written")
         # the PNGs once every pair is predicted: one colour range for the whole run
@@ -245,12 +279,82 @@ def set_corr(model, corr: str) -> None:
     model.corr_implementation = corr
 
 
-def _write_confidence(model, left, right, out, name, scales, iters, scale: float = 1.0) -> None:
-    """w_rc, w_ic, w_soft (PFM + grey PNG with a bar) at the input size; with ``scale`` != 1 the
-    teacher runs on the resized pair (as the disparity) and the weights are resized back."""
-    import torch.nn.functional as F
+def _calibration_source(args):
+    """None without depth options; else a function (left path, H, W) -> :class:`StereoCalib` for
+    that image (a calibration for another image size is rescaled, with a note)."""
+    from pathlib import Path
+
+    from cststereo.commands._common import fmt_size
+    from cststereo.errors import ConfigError
+    from cststereo.geometry import StereoCalib, read_calib
+
+    focal = args.focal is not None or args.baseline is not None or args.doffs is not None
+    if args.calib is None and not focal:
+        for flag, given in (("--ply", args.ply), ("--min-confidence", args.min_confidence is not None)):
+            if given:
+                raise ConfigError(f"{flag} needs a calibration: --calib FILE or --focal F --baseline B")
+        return None
+    if args.calib is not None and focal:
+        raise ConfigError("give --calib FILE or --focal F --baseline B [--doffs D], not both")
+    if focal and (args.focal is None or args.baseline is None):
+        raise ConfigError("--focal F (px) and --baseline B (metres) go together")
+    if focal and not (args.focal > 0 and args.baseline > 0):
+        raise ConfigError(f"--focal and --baseline must be > 0, got {args.focal:g} px and {args.baseline:g} m")
+    if args.min_confidence is not None and not 0.0 <= args.min_confidence <= 1.0:
+        raise ConfigError(f"--min-confidence must be in 0..1 (w_soft), got {args.min_confidence:g}")
+    noted: set[tuple] = set()
+    one = None if focal or Path(args.calib).is_dir() else read_calib(args.calib)  # errors before the model runs
+
+    def calib_of(lpath: str, height: int, width: int) -> StereoCalib:
+        if focal:
+            return StereoCalib.from_focal(args.focal, args.baseline, args.doffs or 0.0, width=width, height=height)
+        path = Path(args.calib)
+        if one is None:
+            stem = Path(lpath).stem
+            names = [f"{stem}.txt", f"{stem.rsplit('_', 1)[0]}.txt"]  # KITTI 000000_10.png -> 000000.txt
+            path = next((path / n for n in names if (path / n).is_file()), path / names[0])
+        cal, resized = (one or read_calib(path)).for_image(width, height)
+        if resized and (path, height, width) not in noted:
+            noted.add((path, height, width))
+            print(f"cststereo predict: note: {path} is for another image size; scaled to {fmt_size(height, width)}: "
+                  f"{cal.describe()}")
+        return cal
+
+    return calib_of
+
+
+def _write_depth(args, cal, disp, conf, left, out, name) -> None:
+    """<name>_depth.pfm (m, +inf unknown), <name>_depth_mm.png (uint16 mm, 0 unknown), <name>.ply."""
+    import numpy as np
 
     from cststereo import io
+    from cststereo.geometry import DEPTH_PNG_MAX_M, depth_from_disparity, point_cloud, write_depth_png, write_ply
+
+    w_soft = None if conf is None else conf["w_soft"]
+    depth, known = depth_from_disparity(disp, cal, w_soft, args.min_confidence)
+    io.write_pfm(out / f"{name}_depth.pfm", depth)
+    far = write_depth_png(out / f"{name}_depth_mm.png", depth, known)
+    z = depth[known]
+    rng = f"{np.percentile(z, 1):.2f}..{np.percentile(z, 99):.2f} m (1st..99th percentile)" if z.size else "none"
+    why = "d <= 0" + ("" if args.min_confidence is None else f" or w_soft < {args.min_confidence:g}")
+    line = f"  depth: {100 * known.mean():.1f} % known ({why} = unknown), {rng}"
+    if far:
+        line += f"; {far} pixels beyond {DEPTH_PNG_MAX_M} m are 0 in the mm PNG (kept in the PFM)"
+    if args.ply:
+        pts, idx = point_cloud(depth, cal, known)
+        rgb = np.clip(np.round(left[0].permute(1, 2, 0).cpu().numpy()), 0, 255).astype(np.uint8).reshape(-1, 3)
+        write_ply(out / f"{name}.ply", pts, rgb[idx], {"confidence": w_soft.reshape(-1)[idx].astype(np.float32)},
+                  comments=("cststereo predict: metres, left camera frame (x right, y down, z forward)",
+                            f"calibration: {cal.describe()}"))
+        line += f"; {len(pts)} points in {name}.ply"
+    print(line)
+
+
+def _confidence_maps(model, left, right, scales, iters, scale: float = 1.0) -> dict:
+    """w_rc, w_ic, w_soft (H,W float32 numpy) at the input size; with ``scale`` != 1 the teacher
+    runs on the resized pair (as the disparity) and the weights are resized back."""
+    import torch.nn.functional as F
+
     from cststereo.engine.evaluate import working_size
     from cststereo.selftrain.teacher import FilterConfig, teacher_pass
 
@@ -260,11 +364,20 @@ def _write_confidence(model, left, right, out, name, scales, iters, scale: float
         left, right = (F.interpolate(x, size=(h, w), mode="bilinear", antialias=True, align_corners=False)
                        .clamp_(0.0, 255.0) for x in (left, right))
     t = teacher_pass(model, left, right, FilterConfig(scales=scales, iters=iters))
+    maps = {}
     for key in ("w_rc", "w_ic", "w_soft"):
         m = getattr(t, key).float()
         if (h, w) != (H, W):
             m = F.interpolate(m, size=(H, W), mode="bilinear", align_corners=False).clamp_(0.0, 1.0)
-        arr = m[0, 0].cpu().numpy()
+        maps[key] = m[0, 0].cpu().numpy()
+    return maps
+
+
+def _write_confidence(maps: dict, out, name) -> None:
+    """The confidence maps as PFM + grey PNG with a bar."""
+    from cststereo import io
+
+    for key, arr in maps.items():
         io.write_pfm(out / f"{name}_{key}.pfm", arr)
         io.write_confidence_png(out / f"{name}_{key}.png", arr,
                                 label=f"{key}: white 1 = trusted, black 0 = rejected")
