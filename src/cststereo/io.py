@@ -237,6 +237,8 @@ def _open_image(path: PathLike):
 
     p = _existing(path)
     limit = max_image_pixels()
+    if Image.MAX_IMAGE_PIXELS is not None and limit > Image.MAX_IMAGE_PIXELS:
+        Image.MAX_IMAGE_PIXELS = limit  # a limit raised by the user also lifts Pillow's own (2x) refusal
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the limit is ours (below)
