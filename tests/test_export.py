@@ -83,8 +83,10 @@ def test_torchscript_round_trip(exported, pairs, reference):
     assert meta["model"] == "raft_stereo_tiny" and meta["iters"] == ITERS and meta["size"] == [H, W]
     assert meta["outputs"] == ["disp", "w_ic"]
     disp, w_ic = module(left, right)
-    np.testing.assert_allclose(disp.numpy(), disp_ref, atol=1e-5)
-    np.testing.assert_allclose(w_ic.numpy(), w_ic_ref, atol=1e-5)
+    # the eager reference runs the memory-lean (banded, in-place) encoder path of no_grad inference,
+    # the trace the plain one: the summation order differs, by ~3e-5 px at most here
+    np.testing.assert_allclose(disp.numpy(), disp_ref, atol=1e-4)
+    np.testing.assert_allclose(w_ic.numpy(), w_ic_ref, atol=1e-4)
     with pytest.raises(Exception, match=f"B,3,{H},{W}"):
         module(left[..., :-2], right[..., :-2])
 

@@ -75,6 +75,7 @@ def _as_2d(name: str, array) -> np.ndarray:
 # PFM
 
 _WS = b" \t\r\n\v\f"
+_PFM_HEADER_BYTES = 4096  # the header (4 tokens of at most 64 bytes each and whitespace) is read first
 
 
 def _pfm_tokens(buf: bytes, count: int, path: Path) -> tuple[list[bytes], int]:
@@ -97,8 +98,9 @@ def _pfm_tokens(buf: bytes, count: int, path: Path) -> tuple[list[bytes], int]:
     return tokens, pos
 
 
-def _pfm_header(buf: bytes, path: Path) -> tuple[int, int, int, bool, int]:
-    """Parse a PFM header: (channels, width, height, little_endian, data offset)."""
+def _pfm_header(buf: bytes, path: Path, total: int | None = None) -> tuple[int, int, int, bool, int]:
+    """Parse a PFM header from the file's first bytes ``buf`` (``total``: the file size, default
+    ``len(buf)``): (channels, width, height, little_endian, data offset)."""
     if not buf.startswith((b"PF", b"Pf")):
         raise FileFormatError(f"{path}: not a PFM file (first bytes {buf[:2]!r}, expected b'PF' or b'Pf')")
     (magic, w_tok, h_tok, s_tok), pos = _pfm_tokens(buf, 4, path)
@@ -119,7 +121,8 @@ def _pfm_header(buf: bytes, path: Path) -> tuple[int, int, int, bool, int]:
         raise FileFormatError(f"{path}: bad PFM header: scale {scale} must be non-zero (its sign gives the endianness)")
     # one whitespace byte ends the header; "\r\n" counts as one when the data size then fits exactly
     need = width * height * channels * 4
-    pos += 2 if buf[pos:pos + 2] == b"\r\n" and len(buf) - pos - 2 == need else 1
+    total = len(buf) if total is None else total
+    pos += 2 if buf[pos:pos + 2] == b"\r\n" and total - pos - 2 == need else 1
     return channels, width, height, scale < 0, pos
 
 
@@ -131,15 +134,28 @@ def read_pfm(path: PathLike) -> np.ndarray:
     Raises :class:`FileFormatError` for a bad header or truncated data.
     """
     p = _existing(path)
-    buf = p.read_bytes()
-    channels, width, height, little, pos = _pfm_header(buf, p)
+    total = p.stat().st_size
+    with open(p, "rb") as fh:
+        head = fh.read(_PFM_HEADER_BYTES)
+    channels, width, height, little, pos = _pfm_header(head, p, total)
     count = width * height * channels
     need = count * 4
-    have = len(buf) - pos
+    have = total - pos
     if have < need:
         raise FileFormatError(
             f"{p}: truncated PFM data: {width}x{height}x{channels} float32 need {need} bytes, file has {max(have, 0)}"
         )
+    if have - need >= 4:  # room for more values: another sample type, or a header that lies
+        hint = " (8 bytes per value: float64 data? PFM holds float32)" if have == 2 * need else ""
+        raise FileFormatError(f"{p}: PFM data has {have} bytes but {width}x{height}x{channels} float32 need "
+                              f"{need}{hint}")
+    limit = max_image_pixels()
+    if width * height > limit:
+        raise FileFormatError(f"{p}: PFM of {height}x{width} (HxW) = {width * height / 1e6:.0f} M pixels is above "
+                              f"the limit of {limit / 1e6:.0f} M pixels; set CSTSTEREO_MAX_PIXELS to read it")
+    buf = p.read_bytes()
+    if len(buf) != total:
+        raise FileFormatError(f"{p}: the file changed while it was read")
     data = np.frombuffer(buf, dtype="<f4" if little else ">f4", count=count, offset=pos)
     shape = (height, width, 3) if channels == 3 else (height, width)
     return np.flipud(data.reshape(shape)).astype(np.float32)  # native byte order, top row first
@@ -170,15 +186,68 @@ def write_pfm(path: PathLike, array, little_endian: bool = True) -> None:
 
 _PIL_ERRORS = (OSError, SyntaxError, ValueError, EOFError)
 
+#: largest image (width * height) read before decoding is refused; the environment variable
+#: ``CSTSTEREO_MAX_PIXELS`` changes it (a 100 M pixel RGB image takes 1.2 GB as float32)
+MAX_IMAGE_PIXELS = 100_000_000
+#: deflate (PNG) never expands data more than about 1032:1, so a PNG whose header claims more
+#: pixel bytes than this times the file size cannot hold them (a damaged or forged header)
+_DEFLATE_MAX_RATIO = 1100
+
+
+def max_image_pixels() -> int:
+    """The pixel limit of :func:`read_image` & co.: ``CSTSTEREO_MAX_PIXELS`` or :data:`MAX_IMAGE_PIXELS`."""
+    raw = os.environ.get("CSTSTEREO_MAX_PIXELS", "").strip()
+    if not raw:
+        return MAX_IMAGE_PIXELS
+    try:
+        value = int(float(raw))
+    except ValueError:
+        raise InputError(f"CSTSTEREO_MAX_PIXELS={raw!r} is not a number of pixels") from None
+    if value <= 0:
+        raise InputError(f"CSTSTEREO_MAX_PIXELS={raw!r} must be > 0")
+    return value
+
+
+def _check_image_size(img, p: Path, limit: int) -> None:
+    """Refuse, before decoding, images above ``limit`` pixels and PNGs whose header claims more
+    pixel data than the file can hold."""
+    w, h = img.size
+    if w <= 0 or h <= 0:
+        raise FileFormatError(f"{p}: image header gives an empty size {h}x{w} (HxW)")
+    if w * h > limit:
+        raise FileFormatError(f"{p}: image header claims {h}x{w} (HxW) = {w * h / 1e6:.0f} M pixels, above the "
+                              f"limit of {limit / 1e6:.0f} M pixels (a decompression bomb or a damaged file); "
+                              "set CSTSTEREO_MAX_PIXELS to read larger images")
+    if img.format == "PNG":
+        least = h * (1 + (w + 7) // 8)  # the filtered rows at 1 bit per pixel: the smallest possible data
+        size = p.stat().st_size
+        if least > size * _DEFLATE_MAX_RATIO:
+            raise FileFormatError(f"{p}: PNG header claims {h}x{w} (HxW) pixels, at least {least} bytes of image "
+                                  f"data, which a file of {size} bytes cannot hold (truncated or damaged)")
+
 
 def _open_image(path: PathLike):
-    """A fully decoded PIL image; any decoding problem becomes a :class:`FileFormatError`."""
+    """A fully decoded PIL image; any decoding problem becomes a :class:`FileFormatError`.
+
+    The size in the header is checked (:func:`_check_image_size`) before any pixel is decoded.
+    """
+    import warnings
+
     from PIL import Image
 
     p = _existing(path)
+    limit = max_image_pixels()
+    if Image.MAX_IMAGE_PIXELS is not None and limit > Image.MAX_IMAGE_PIXELS:
+        Image.MAX_IMAGE_PIXELS = limit  # a limit raised by the user also lifts Pillow's own (2x) refusal
     try:
-        img = Image.open(p)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the limit is ours (below)
+            img = Image.open(p)
+        _check_image_size(img, p, limit)
         img.load()
+    except Image.DecompressionBombError as exc:
+        raise FileFormatError(f"{p}: image header claims more than the limit of {limit / 1e6:.0f} M pixels "
+                              f"(a decompression bomb or a damaged file: {exc})") from None
     except _PIL_ERRORS as exc:
         raise FileFormatError(f"{p}: cannot decode image ({type(exc).__name__}: {exc})") from exc
     return img
@@ -267,9 +336,36 @@ def _read_png_disparity(path: Path, scale: float) -> np.ndarray:
     return np.asarray(img).astype(np.float32) / np.float32(scale)
 
 
+def check_npy_size(path: Path) -> None:
+    """Refuse a .npy whose header claims more data than the file holds (before allocating it)."""
+    fmt = np.lib.format
+    with open(path, "rb") as fh:
+        version = fmt.read_magic(fh)
+        reader = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(version)
+        if reader is None:  # a newer format version: np.load checks it itself
+            return
+        shape, _, dtype = reader(fh)
+        offset = fh.tell()
+    if dtype.hasobject:
+        raise FileFormatError(f"{path}: .npy holds Python objects (needs pickle), not a numeric disparity array")
+    need = math.prod(shape) * dtype.itemsize
+    have = path.stat().st_size - offset
+    if need != have:
+        raise FileFormatError(f"{path}: .npy header claims shape {tuple(shape)} of {dtype} ({need} bytes) but "
+                              f"the file holds {have} bytes of data (truncated or damaged)")
+    limit = max_image_pixels()
+    if len(shape) >= 2 and shape[-1] * shape[-2] > limit:
+        raise FileFormatError(f"{path}: .npy of {shape[-2]}x{shape[-1]} (HxW) = {shape[-1] * shape[-2] / 1e6:.0f} "
+                              f"M pixels is above the limit of {limit / 1e6:.0f} M pixels; set CSTSTEREO_MAX_PIXELS "
+                              "to read it")
+
+
 def _read_npy_disparity(path: Path) -> np.ndarray:
     try:
+        check_npy_size(path)
         arr = np.load(path, allow_pickle=False)
+    except FileFormatError:
+        raise
     except (OSError, ValueError, EOFError) as exc:
         raise FileFormatError(f"{path}: cannot read .npy disparity ({exc})") from exc
     try:
@@ -495,6 +591,7 @@ class MiddleburyCalib:
         return self.baseline * self.focal / (disp + self.doffs)
 
 
+_CALIB_MAX_BYTES = 64 * 1024
 _CALIB_REQUIRED = ("cam0", "doffs", "baseline", "width", "height", "ndisp", "vmin", "vmax")
 
 
@@ -523,8 +620,16 @@ def read_middlebury_calib(path: PathLike) -> MiddleburyCalib:
     :class:`FileFormatError` listing them.
     """
     p = _existing(path)
+    size = p.stat().st_size
+    if size > _CALIB_MAX_BYTES:
+        raise FileFormatError(f"{p}: {size} bytes is too large for a calib.txt (a few hundred bytes of key=value "
+                              "lines); wrong file?")
+    data = p.read_bytes()
+    if b"\0" in data:
+        raise FileFormatError(f"{p}: calib.txt holds NUL bytes: not a plain text file "
+                              "(UTF-16 or binary? save it as ASCII/UTF-8 key=value lines)")
     raw: dict[str, str] = {}
-    for line in p.read_text(errors="replace").splitlines():
+    for line in data.decode("utf-8", errors="replace").splitlines():
         m = re.match(r"\s*([A-Za-z0-9_]+)\s*=\s*(.*?)\s*$", line)
         if m:
             raw[m.group(1)] = m.group(2)
@@ -534,6 +639,12 @@ def read_middlebury_calib(path: PathLike) -> MiddleburyCalib:
     cam0 = _parse_matrix(raw["cam0"], p, "cam0")
     cam1 = _parse_matrix(raw["cam1"], p, "cam1") if "cam1" in raw else None
     num = {k: _calib_number(raw, k, p) for k in _CALIB_REQUIRED if k != "cam0"}
+    for key in ("width", "height", "ndisp"):
+        if not (math.isfinite(num[key]) and num[key] == int(num[key]) and num[key] > 0):
+            raise FileFormatError(f"{p}: {key}={raw[key]!r} must be a positive whole number")
+    for key in ("doffs", "baseline", "vmin", "vmax"):
+        if not math.isfinite(num[key]):
+            raise FileFormatError(f"{p}: {key}={raw[key]!r} must be finite")
     return MiddleburyCalib(
         focal=cam0[0][0], cx=cam0[0][2], cy=cam0[1][2], doffs=num["doffs"], baseline=num["baseline"],
         width=int(num["width"]), height=int(num["height"]), ndisp=int(num["ndisp"]),

@@ -9,6 +9,8 @@ ETH3D bad-1 on non-occluded pixels, SceneFlow EPE (|d| < 192). Other datasets (f
 synthetic, motorcycle) get EPE, D1, bad-1..4 and RMSE on the valid mask (and on nocc where known).
 Writes per-image JSON and an aggregate table with --out. CREStereo (the port's
 crestereo_eth3d.pth with --model crestereo) runs the official two-pass protocol (docs/crestereo.md).
+A sample that cannot be read is an error; with --skip-bad it is left out, named on stderr
+and listed under "skipped" in the JSON.
 
 Examples:
   cststereo evaluate -c raft_stereo_tiny-synth --dataset motorcycle --data scale=0.5
@@ -57,6 +59,10 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="folder for metrics.json and per-image predictions")
     p.add_argument("--save-predictions", action="store_true", help="write each prediction as PFM into --out")
     p.add_argument("--json", action="store_true", help="print the aggregate as JSON instead of a table")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="leave out the samples that cannot be read (damaged files, sizes that differ ...): "
+                        "each is named on stderr, the count goes into the output; without it the first "
+                        "bad sample is an error")
     g = p.add_argument_group("benchmark submissions (see above)")
     g.add_argument("--submit", default=None, metavar="BENCHMARK",
                    help="write a submission for kitti2015, kitti2012, middlebury or eth3d into --out "
@@ -92,6 +98,8 @@ def run(args) -> int:
     for flag, value in (("--checkpoint/-c", args.checkpoint), ("--dataset", args.dataset)):
         if value is None:
             raise ConfigError(f"evaluate needs {flag} (or --submit / --check-submission)")
+    if args.skip_bad:
+        kwargs["skip_bad"] = True
     dataset = build_dataset(args.dataset, **kwargs)
     model = load_model(args)
     facts = checkpoint_facts(args.checkpoint)
@@ -116,6 +124,9 @@ def run(args) -> int:
     result.update(checkpoint=str(args.checkpoint), dataset={"name": args.dataset, **{k: str(v) for k, v in kwargs.items()}},
                   units=units, averaging=averaging)
     result.setdefault("scale", scale)
+    skipped = getattr(dataset, "skipped", None)
+    if skipped is not None:
+        result["skipped"] = [{"name": n, "error": e} for n, e in skipped]
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -130,7 +141,8 @@ def run(args) -> int:
     if args.json:
         print(json.dumps({"benchmark": result["benchmark"], **result["tables"]}, indent=2, default=str))
     else:
-        print(f"{args.dataset}: {len(result['per_image'])} images, metric definition: {result['benchmark']}, "
+        gone = f" ({len(skipped)} bad ones skipped)" if skipped else ""
+        print(f"{args.dataset}: {len(result['per_image'])} images{gone}, metric definition: {result['benchmark']}, "
               f"--scale {scale:g}, {result['seconds_per_image']:.2f} s/image")
         print(format_table(result["tables"]))
         print(f"units: {units}; averaging: {averaging.replace('_', ' ')} (mean of per-image values for "

@@ -19,7 +19,7 @@ from torch import nn
 
 from cststereo.errors import ConfigError
 from cststereo.models.base import StereoModel, check_disp_init
-from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock
+from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock, lean
 from cststereo.models.corr import CORR_IMPLEMENTATIONS
 from cststereo.models.registry import check_overrides, register_model
 from cststereo.models.update import BasicMultiUpdateBlock
@@ -62,6 +62,10 @@ class RAFTStereo(StereoModel):
     """
 
     name = "raft_stereo"
+    #: False: in eval mode without autograd only the LAST iteration is upsampled to full size
+    #: (``disp_iters`` then holds just the final disparity; the low-res ones are all kept). What
+    #: ``predict`` uses when nothing needs every iteration: 23 MB less per iteration at 2000x2900.
+    keep_iters = True
 
     def __init__(self, *, hidden_dims: Sequence[int] = (128, 128, 128), corr_implementation: str = "reg",
                  shared_backbone: bool = False, corr_levels: int = 4, corr_radius: int = 4,
@@ -119,7 +123,18 @@ class RAFTStereo(StereoModel):
     def encode(self, image1: torch.Tensor, image2: torch.Tensor):
         """Normalised images B,3,H,W -> (hidden states, context zqr biases, fmap1, fmap2)."""
         n = self.n_gru_layers
-        if self.shared_backbone:
+        if lean(image1) and not self.training:  # inference: one image at a time through the encoders
+            # (half the memory; in eval mode every norm is per image or fixed: the same values)
+            if self.shared_backbone:
+                trunk1 = self.cnet.trunk(image1)
+                heads, fmap1 = self.cnet.heads(trunk1, n), self.conv2(trunk1)
+                del trunk1
+                fmap2 = self.conv2(self.cnet.trunk(image2))
+            else:
+                heads = self.cnet.heads(self.cnet.trunk(image1), n)
+                fmap1 = self.fnet(image1)
+                fmap2 = self.fnet(image2)
+        elif self.shared_backbone:
             both = self.cnet.trunk(torch.cat([image1, image2], dim=0))  # 2B,w3,h,w
             heads = self.cnet.heads(both[: image1.shape[0]], n)
             fmap1, fmap2 = self.conv2(both).chunk(2, dim=0)  # B,D,h,w each
@@ -145,7 +160,10 @@ class RAFTStereo(StereoModel):
         if disp_init is not None:
             coords1 = coords1 - self._check_init(disp_init, b, h, w)
         flow_iters, up_iters = [], []
-        first_up = iters - (iters if upsample_iters is None else upsample_iters)
+        keep = iters if upsample_iters is None else upsample_iters
+        if not (self.keep_iters or self.training or torch.is_grad_enabled()):
+            keep = 1  # keep_iters=False (predict without confidence): only the last one is upsampled
+        first_up = iters - keep
         for it in range(iters):
             coords1 = coords1.detach()
             corr = corr_fn(coords1)  # B,L*(2r+1),h,w
@@ -158,7 +176,7 @@ class RAFTStereo(StereoModel):
             coords1 = coords1 + delta
             flow = coords1 - coords0
             flow_iters.append(-flow)
-            if mask is not None:  # iterations before the last ``upsample_iters`` skip the mask head too
+            if mask is not None:  # iterations before the last ``keep`` skip the mask head too
                 up_iters.append(-convex_upsample(flow, mask, self.factor))
         aux = {"disp_lowres_iters": flow_iters, "factor": self.factor, "fmap1": fmap1, "fmap2": fmap2,
                "corr_scale": float(fmap1.shape[1]) ** -0.5}
