@@ -26,7 +26,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import add_clock_argument, git_commit, now, set_clock  # noqa: E402
-from selftrain_speed import build_steps  # noqa: E402
+from selftrain_speed import build_steps, timed_step  # noqa: E402
 
 
 class Sized:
@@ -74,12 +74,7 @@ def main() -> None:
     del fns["supervised"]
 
     def one(fn, step):
-        t0 = now()
-        loss, _ = fn(step)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return now() - t0
+        return timed_step(fn, step, opt)
 
     labeller = fns["cst_cache_on"].labeller
     for i in range(len(unl)):  # every image cached: the cache-on steps below are pure hits

@@ -36,6 +36,16 @@ class InMemory(torch.utils.data.Dataset):
         return self.samples[i]
 
 
+def timed_step(fn, step: int, opt) -> float:
+    """Seconds (of the benchmark's clock) of one optimiser step of the step function ``fn``."""
+    t0 = now()
+    loss, _ = fn(step)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return now() - t0
+
+
 def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[int, int], images: int,
                 ema_every: int, variants=("cst_cache_off", "cst_cache_on", "cst_crop_teacher"), filters=None):
     """(step functions by name, the optimizer, the unlabelled set) sharing one student model.
@@ -98,12 +108,7 @@ def main() -> None:
                                        filters=FilterConfig(iters=args.teacher_iters))
 
     def one(fn, step):
-        t0 = now()
-        loss, _ = fn(step)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return now() - t0
+        return timed_step(fn, step, opt)
 
     # warm-up, then interleaved repetitions; the CST cache sees a realistic hit rate because its
     # steps walk through the unlabelled set as in training (EMA updates every K steps).
