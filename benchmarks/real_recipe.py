@@ -1,0 +1,113 @@
+"""Tune the real-data self-training recipe on the ``train`` split only.
+
+Every variant self-trains the start checkpoint on the unlabelled ``train`` images of ``--root``
+(labels never read for training or for choosing the student: ``select=unsupervised``) and is then
+scored on the labels of the same ``train`` images, at half and at the stored size (the
+transductive use; tuning never reads the ``test`` split, which ``real_adaptation.py`` reports on).
+
+Variants (all with batch 4 crops of 96x192, the defaults of ``SelfTrainConfig`` otherwise):
+  half       unlabelled images at scale 0.5 (the setting of docs/real_adaptation.md)
+  stored     unlabelled images at their stored size
+  mixed      both: each image at 0.5 and at 1.0 (two datasets of equal weight)
+  mixed+src  mixed, plus one labelled synthetic ``source_wide`` pair in every batch
+
+    python benchmarks/real_recipe.py --root ../shared/data/real --steps 100 --threads 1
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from _common import git_commit
+
+SIZES = (("half", 0.5), ("stored", 1.0))
+
+
+def variants(root: str):
+    from cststereo.engine.batches import DatasetSpec
+
+    def unl(scale):
+        return DatasetSpec("folder", {"root": root, "split": "train", "scale": scale})
+
+    src = (DatasetSpec("synthetic", {"preset": "source_wide", "n": 100_000, "size": [128, 256], "seed": 7}),)
+    return {
+        "half": dict(datasets=(unl(0.5),)),
+        "stored": dict(datasets=(unl(1.0),)),
+        "mixed": dict(datasets=(unl(0.5), unl(1.0))),
+        "mixed+src": dict(datasets=(unl(0.5), unl(1.0)), labelled=src, labelled_per_batch=1),
+    }
+
+
+def score(model, root: str) -> dict:
+    from cststereo.data.registry import build_dataset
+    from cststereo.engine.evaluate import evaluate
+
+    out = {}
+    for name, scale in SIZES:
+        t = evaluate(model, build_dataset("folder", root=root, split="train", scale=scale),
+                     benchmark=None, progress=False)["tables"]["all"]
+        out[name] = {"epe": t["epe"], "bad2": t["bad2"]}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", required=True)
+    p.add_argument("--init", default="raft_stereo_tiny-synth")
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--ema-every", default="20")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--only", nargs="*")
+    p.add_argument("--work", default="runs/real_recipe")
+    p.add_argument("--json", default="docs/real_recipe.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from cststereo.engine.selftrain import SelfTrainConfig, selftrain
+    from cststereo.models import load_checkpoint
+
+    out_path = Path(args.json)
+    res = json.loads(out_path.read_text())["rows"] if out_path.exists() else {}
+    if "pretrained" not in res:
+        res["pretrained"] = score(load_checkpoint(args.init), args.root)
+        print("pretrained", json.dumps(res["pretrained"]), flush=True)
+    for name, over in variants(args.root).items():
+        if args.only and name not in args.only:
+            continue
+        ema_every = args.ema_every if args.ema_every == "never" else int(args.ema_every)
+        cfg = SelfTrainConfig(init=args.init, steps=args.steps, ema_every=ema_every, seed=args.seed,
+                              select="unsupervised", select_every=args.steps // 5,
+                              save_every=args.steps // 5, **over)
+        t0 = time.time()
+        paths = selftrain(cfg, Path(args.work) / name, progress=False, tensorboard=False)
+        row = {"seconds": time.time() - t0}
+        for tag, key in (("selected", "best_student"), ("last", "student")):
+            row[tag] = score(load_checkpoint(paths[key]), args.root)
+        res[name] = row
+        print(name, json.dumps(row), flush=True)
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        out_path.write_text(json.dumps({"commit": git_commit(), "steps": args.steps, "seed": args.seed,
+                                        "ema_every": args.ema_every, "init": args.init, "rows": res},
+                                       indent=1))
+    base = res["pretrained"]
+    print(f"\n{'variant':22s} {'half EPE/bad2':>14s} {'stored EPE/bad2':>16s}")
+    print(f"{'pretrained':22s} {base['half']['epe']:7.2f}/{base['half']['bad2']:5.1f} "
+          f"{base['stored']['epe']:9.2f}/{base['stored']['bad2']:5.1f}")
+    for name, row in res.items():
+        if name == "pretrained":
+            continue
+        for tag in ("selected", "last"):
+            r = row[tag]
+            print(f"{name + ' ' + tag:22s} {r['half']['epe']:7.2f}/{r['half']['bad2']:5.1f} "
+                  f"{r['stored']['epe']:9.2f}/{r['stored']['bad2']:5.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
