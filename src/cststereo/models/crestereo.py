@@ -22,7 +22,6 @@ Inference protocols (``protocol``, eval mode only; training always runs the sing
 """
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any, Sequence
 
@@ -34,7 +33,7 @@ from cststereo.errors import ConfigError, InputError
 from cststereo.models.base import StereoModel, check_disp_init
 from cststereo.models.blocks import InstanceNorm2d, ResidualBlock, init_encoder_weights
 from cststereo.models.raft_stereo import convex_upsample
-from cststereo.models.registry import check_overrides, register_model
+from cststereo.models.registry import preset_builder, register_model
 
 PROTOCOLS = ("two_pass", "single")
 GROUPS = 4  # AGCL correlation groups
@@ -466,12 +465,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _build(preset: dict[str, Any], **overrides: Any) -> CREStereo:
-    check_overrides(CREStereo, overrides)
-    return CREStereo(**{**preset, **overrides})
-
-
 register_model("crestereo", doc="CREStereo, the PyTorch port's architecture (loads its crestereo_eth3d.pth)")(
-    functools.partial(_build, PRESETS["crestereo"]))
+    preset_builder(CREStereo, PRESETS["crestereo"]))
 register_model("crestereo_tiny", doc="slim CREStereo for 2 CPU cores (feature width 96)")(
-    functools.partial(_build, PRESETS["crestereo_tiny"]))
+    preset_builder(CREStereo, PRESETS["crestereo_tiny"]))

@@ -35,7 +35,7 @@ from cststereo.models.igev_blocks import (
     soft_argmax,
 )
 from cststereo.models.igev_update import ChannelAttention, IGEVUpdateBlock, SelectiveUpdateBlock, SpatialAttention
-from cststereo.models.registry import check_overrides, register_model
+from cststereo.models.registry import preset_builder, register_model
 
 GROUPS = 8  # channels of the group-wise correlation volume
 
@@ -227,14 +227,7 @@ _DOCS = {
 }
 
 
-def _builder(preset: dict[str, Any], doc: str):
-    def build(**overrides: Any) -> IGEVStereo:
-        check_overrides(IGEVStereo, overrides)
-        return IGEVStereo(**{**preset, **overrides})
-
-    build.__doc__ = doc
-    return build
 
 
 for _name, _preset in PRESETS.items():
-    register_model(_name, doc=_DOCS[_name])(_builder(_preset, _DOCS[_name]))
+    register_model(_name, doc=_DOCS[_name])(preset_builder(IGEVStereo, _preset, _DOCS[_name]))

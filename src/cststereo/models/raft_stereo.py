@@ -21,7 +21,7 @@ from cststereo.errors import ConfigError
 from cststereo.models.base import StereoModel, check_disp_init
 from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock, lean
 from cststereo.models.corr import CORR_IMPLEMENTATIONS
-from cststereo.models.registry import check_overrides, register_model
+from cststereo.models.registry import preset_builder, register_model
 from cststereo.models.update import BasicMultiUpdateBlock
 
 
@@ -218,20 +218,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _builder(preset: dict[str, Any], doc: str):
-    def build(**overrides: Any) -> RAFTStereo:
-        check_overrides(RAFTStereo, overrides)
-        return RAFTStereo(**{**preset, **overrides})
-
-    build.__doc__ = doc
-    return build
-
-
 register_model("raft_stereo", doc="RAFT-Stereo, authors' defaults (sceneflow/middlebury/eth3d releases)")(
-    _builder(PRESETS["raft_stereo"], "RAFT-Stereo defaults"))
+    preset_builder(RAFTStereo, PRESETS["raft_stereo"], "RAFT-Stereo defaults"))
 register_model("raft_stereo_realtime", doc="RAFT-Stereo realtime release: shared backbone, 1/8, 2 GRUs, "
-               "slow-fast, 7 iterations")(_builder(PRESETS["raft_stereo_realtime"], "RAFT-Stereo realtime"))
+               "slow-fast, 7 iterations")(preset_builder(RAFTStereo, PRESETS["raft_stereo_realtime"], "RAFT-Stereo realtime"))
 register_model("raft_stereo_rvc", doc="RAFT-Stereo with instance-norm context encoder (iraftstereo_rvc release)")(
-    _builder(PRESETS["raft_stereo_rvc"], "RAFT-Stereo RVC"))
+    preset_builder(RAFTStereo, PRESETS["raft_stereo_rvc"], "RAFT-Stereo RVC"))
 register_model("raft_stereo_tiny", doc="slim RAFT-Stereo for the CPU demo (~2 M parameters)")(
-    _builder(PRESETS["raft_stereo_tiny"], "slim RAFT-Stereo"))
+    preset_builder(RAFTStereo, PRESETS["raft_stereo_tiny"], "slim RAFT-Stereo"))

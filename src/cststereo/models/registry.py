@@ -66,3 +66,14 @@ def check_overrides(cls: type, overrides: dict[str, Any]) -> None:
         raise ConfigError(
             f"{cls.__name__}: unknown option(s) {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}"
         )
+
+
+def preset_builder(cls: type, preset: dict[str, Any], doc: str = "") -> Callable[..., Any]:
+    """A registrable builder: ``cls(**preset, **overrides)``, unknown override keys refused."""
+
+    def build(**overrides: Any):
+        check_overrides(cls, overrides)
+        return cls(**{**preset, **overrides})
+
+    build.__doc__ = doc or f"{cls.__name__} preset"
+    return build
