@@ -8,6 +8,7 @@ tamed disparity-feedback convs, which are stored. Here the weights are rebuilt, 
 """
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -90,6 +91,24 @@ def test_parity_with_authors_every_iteration_and_init(fixture, loaded, cfg):
     assert (out.aux["init_disp_up"] - ref[f"{cfg}.init_up"]).abs().max() < TOL
     # the fixture is not trivial: the iterations move, the output is pixels away from zero
     assert float((expect[-1] - expect[0]).abs().mean()) > 0.1 and float(expect.abs().mean()) > 5
+
+
+@pytest.mark.parametrize("cfg", ["igev", "selective"])
+def test_upsample_only_the_last_iterations_like_the_authors_test_mode(fixture, loaded, cfg):
+    """upsample_iters=k (the authors' test_mode for k=1) keeps the fixture's last k iterations and,
+    in eval mode, leaves out init_disp_up; the low-resolution iterations are all still there."""
+    meta, ref = fixture
+    model, expect = loaded(cfg), ref[f"{cfg}.iters"]
+    with torch.no_grad():
+        for k in (1, 2):
+            out = model(ref["left"], ref["right"], iters=meta["iters"], upsample_iters=k)
+            assert len(out.disp_iters) == k and "init_disp_up" not in out.aux
+            assert len(out.aux["disp_lowres_iters"]) == meta["iters"]
+            for j in range(k):
+                assert (out.disp_iters[j] - expect[meta["iters"] - k + j]).abs().max() < TOL
+    model = copy.deepcopy(model).train()  # a copy: train-mode batch norm moves its statistics
+    out = model(ref["left"], ref["right"], iters=2, upsample_iters=1)  # training keeps what its loss needs
+    assert out.aux["init_disp_up"].shape == out.disp.shape and len(out.disp_iters) == 1
 
 
 def test_parity_odd_size_padding(fixture, loaded):
@@ -227,3 +246,39 @@ def test_dde_uses_the_geometry_volume_and_the_cap_share_is_reported():
     assert res.extras["cap_exceed_frac"] == pytest.approx(share) and res.stats()["cap_exceed_frac"] == pytest.approx(share)
     with torch.no_grad():
         assert torch.allclose(res.extras["dde_conf"], dde_from_output(model(left, right, iters=2)), atol=1e-6)
+
+
+# ---------------------------------------------------------------------- trained models
+@pytest.mark.parametrize("name", ["igev_stereo_tiny", "selective_igev_tiny"])
+def test_briefly_trained_tiny_models_predict_positive_disparity_and_learn(name):
+    """A few supervised steps on synthetic pairs (the losses of the tiny-synth recipe): the error on
+    held-out pairs falls well below the untrained one and the prediction is positive."""
+    from cststereo.data.registry import build_dataset
+    from cststereo.losses import init_disparity_loss, sequence_loss
+
+    train = build_dataset("synthetic", preset="source", n=4, size=(64, 128), seed=11)
+    test = build_dataset("synthetic", preset="source", n=2, size=(64, 128), seed=4243)
+    stack = lambda ds, k: torch.stack([getattr(ds[i], k) for i in range(len(ds))])  # noqa: E731
+    left, right, gt, valid = (stack(train, k) for k in ("left", "right", "disp", "valid"))
+    tl, tr, tgt, tvalid = (stack(test, k) for k in ("left", "right", "disp", "valid"))
+
+    def test_epe(model):
+        with torch.no_grad():
+            d = model.eval()(tl, tr, iters=4).disp
+        return float((d - tgt).abs()[tvalid].mean()), float((d > 0).float().mean())
+
+    torch.manual_seed(0)
+    model = create_model(name, max_disp=64, train_iters=3)
+    before, _ = test_epe(model)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    for _ in range(12):
+        model.train()
+        out = model(left, right)
+        loss, _ = sequence_loss(out.disp_iters, gt, valid, max_disp=64)
+        loss = loss + init_disparity_loss(out.aux["init_disp_up"], gt, valid, max_disp=64)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after, positive = test_epe(model)
+    assert after < 0.6 * before, (before, after)
+    assert positive > 0.99

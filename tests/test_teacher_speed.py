@@ -67,7 +67,19 @@ def test_ipcf_delta_from_the_tail_equals_the_full_list():
                                  FilterConfig(compute_all=True)], ids=["default", "ipcf-5", "compute_all"])
 def test_exact_speed_levers_leave_the_teacher_outputs_unchanged(tiny, cfg):
     """Upsampling only what the filters read (the default): every output within 1e-5."""
-    model, left, right = tiny
+    _check_exact_levers(*tiny, cfg)
+
+
+@pytest.mark.parametrize("name", ["selective_igev_tiny", "igev_stereo_tiny"])
+def test_exact_speed_levers_on_igev_models(tiny, name):
+    """The same for the IGEV family (its eval pass then also skips the init-disparity upsampling)."""
+    _, left, right = tiny
+    torch.manual_seed(0)
+    model = create_model(name, eval_iters=6, max_disp=64).eval()
+    _check_exact_levers(model, left, right, FilterConfig(compute_all=True))
+
+
+def _check_exact_levers(model, left, right, cfg):
     ref = teacher_pass(model, left, right, FilterConfig(**{**cfg.__dict__, "upsample": "all"}))
     fast = teacher_pass(model, left, right, cfg)
     for k in OUTPUTS:

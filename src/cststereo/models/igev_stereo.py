@@ -59,13 +59,13 @@ class IGEVStereo(StereoModel):
     ``aux`` of the output (on the PADDED 1/4 grid unless said otherwise): ``disp_lowres_iters``
     (B,1,h,w per iteration, 1/4 px), ``init_disp`` (B,1,h,w, the soft-argmax of the geometry
     volume, 1/4 px), ``init_disp_up`` (B,1,H,W full-res px, UNPADDED, context-upsampled like the
-    authors' train-mode output), ``disp_prob`` (B,D,h,w, the geometry volume's distribution over
+    authors' train-mode output; absent in eval mode when ``upsample_iters`` < ``iters``), ``disp_prob`` (B,D,h,w, the geometry volume's distribution over
     bins 0..D-1, used by DDE), ``factor`` 4, ``fmap1``/``fmap2`` (B,96,h,w matching features),
     ``corr_scale`` 1.0 (the all-pairs correlation is an unnormalised dot product), ``max_disp``.
     """
 
     name = "igev_stereo"
-    can_skip_upsampling = False  # every iteration is upsampled (forward keeps the last ones asked for)
+    can_skip_upsampling = True  # forward_padded upsamples only the last ``upsample_iters`` iterations
     factor = 4
 
     def __init__(self, *, max_disp: int = 192, hidden_dims: Sequence[int] = (128, 128, 128),
@@ -117,9 +117,13 @@ class IGEVStereo(StereoModel):
                 m.eval()
 
     # ------------------------------------------------------------------ public API
-    def forward(self, left, right, iters=None, disp_init=None):
-        out = super().forward(left, right, iters=iters, disp_init=disp_init)
-        out.aux["init_disp_up"] = unpad(out.aux["init_disp_up"], out.aux["pad"])
+    def forward(self, left, right, iters=None, disp_init=None, upsample_iters=None):
+        """As :meth:`StereoModel.forward`. With ``upsample_iters`` given in eval mode (a caller that
+        wants only the last predictions, as the authors' ``test_mode``) below ``iters``,
+        ``init_disp_up`` is not computed and left out of ``aux``; in train mode it is always there."""
+        out = super().forward(left, right, iters=iters, disp_init=disp_init, upsample_iters=upsample_iters)
+        if "init_disp_up" in out.aux:
+            out.aux["init_disp_up"] = unpad(out.aux["init_disp_up"], out.aux["pad"])
         return out
 
     # ------------------------------------------------------------------ stages
@@ -162,7 +166,8 @@ class IGEVStereo(StereoModel):
         return context_upsample(4.0 * disp, weights)
 
     def forward_padded(self, left: torch.Tensor, right: torch.Tensor, *, iters: int,
-                       disp_init: torch.Tensor | None) -> tuple[list[torch.Tensor], dict[str, Any]]:
+                       disp_init: torch.Tensor | None, upsample_iters: int | None = None
+                       ) -> tuple[list[torch.Tensor], dict[str, Any]]:
         b, _, h, w = left.shape
         if b * (h // 32) * (w // 32) == 1 and any(m.training for m in self.feature.modules()
                                                   if isinstance(m, nn.BatchNorm2d)):
@@ -171,23 +176,29 @@ class IGEVStereo(StereoModel):
         image1 = 2 * (left / 255.0) - 1.0  # B,3,H,W in [-1, 1]
         image2 = 2 * (right / 255.0) - 1.0
         v = self.volume(image1, image2)
-        spx = F.softmax(self.spx(self.spx_2(self.spx_4(v["f0_left"]), v["stem_2x"])), dim=1)
-        init_up = context_upsample(4.0 * v["init_disp"], spx)
+        keep = iters if upsample_iters is None else upsample_iters
+        init_up = None
+        if self.training or keep == iters:  # the authors' test_mode skips it
+            spx = F.softmax(self.spx(self.spx_2(self.spx_4(v["f0_left"]), v["stem_2x"])), dim=1)
+            init_up = context_upsample(4.0 * v["init_disp"], spx)
         net, ctx, att = self.context(image1)
         lookup = GeoEncodingLookup(v["match_left"].float(), v["match_right"].float(), v["geo"].float(),
                                    levels=self.corr_levels, radius=self.corr_radius)
         b, _, h, w = v["init_disp"].shape
         disp = v["init_disp"] if disp_init is None else self._check_init(disp_init, b, h, w)
         low_iters, up_iters = [], []
-        for _ in range(iters):
+        for i in range(iters):
             disp = disp.detach()
             net, mask_feat, delta = self.update_block(net, ctx, lookup(disp), disp, att)
             disp = disp + delta
             low_iters.append(disp)
-            up_iters.append(self.upsample(disp, mask_feat, v["stem_2x"]))
-        aux = {"disp_lowres_iters": low_iters, "init_disp": v["init_disp"], "init_disp_up": init_up,
+            if i >= iters - keep:
+                up_iters.append(self.upsample(disp, mask_feat, v["stem_2x"]))
+        aux = {"disp_lowres_iters": low_iters, "init_disp": v["init_disp"],
                "disp_prob": v["prob"], "factor": self.factor, "fmap1": v["match_left"], "fmap2": v["match_right"],
                "corr_scale": 1.0, "max_disp": self.max_disp}
+        if init_up is not None:
+            aux["init_disp_up"] = init_up
         return up_iters, aux
 
 
