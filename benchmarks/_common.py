@@ -1,8 +1,11 @@
 """Helpers shared by the benchmark scripts (run them as ``python benchmarks/NAME.py``)."""
 from __future__ import annotations
 
+import gc
+import resource
 import subprocess
 import time
+from pathlib import Path
 
 
 def git_commit() -> str:
@@ -32,3 +35,32 @@ def set_clock(kind: str) -> None:
 def now() -> float:
     """The benchmark clock chosen by :func:`set_clock` (default: wall time)."""
     return _clock()
+
+
+def _status_kib(field: str) -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def peak_growth_mib(fn) -> float:
+    """Run ``fn()`` once; the peak resident memory it took above the resident size before it, MiB.
+
+    Linux: the peak (VmHWM) is reset through /proc/self/clear_refs first, so the figure is the
+    peak of this call (one-time kernel caches included). Elsewhere: the growth of ru_maxrss (0
+    when an earlier peak, e.g. model building, was higher). Call it in a fresh process per figure.
+    """
+    gc.collect()
+    before = _status_kib("VmRSS")
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        reset = True
+    except OSError:
+        reset, before = False, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    fn()
+    after = _status_kib("VmHWM") if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return (after - before) / 1024.0

@@ -13,21 +13,27 @@ raft_stereo_tiny, igev_stereo_tiny and selective_igev_tiny, timed in interleaved
 (``seeded_tensor`` of every key, loaded into ours from their state dict) for both; their code is
 imported from the given folders at run time (see tools/make_igev_fixture.py for the timm 0.5.4
 requirement). Phases: ``forward`` (eval, no grad; theirs ``test_mode=True``, which upsamples the
-last iteration only, ours upsamples every iteration since ``disp_iters`` is part of our output)
-and ``train`` (forward + backward of an L1 loss over every iteration and the initial disparity).
-Prints medians and the ratio ours/theirs (< 1: ours is faster). Peak memory is not measured here.
+last iteration only and skips the init-disparity upsampling; ours ``upsample_iters=1``, the same
+work, and as a third figure ours with every iteration upsampled, ``disp_iters`` complete) and
+``train`` (forward + backward of an L1 loss over every iteration and the initial disparity).
+Prints medians and the ratio ours/theirs (< 1: ours is faster); peak memory of one call of each
+(model, phase) is measured in a fresh subprocess (``_common.peak_growth_mib``; ``--no-memory``
+skips it).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import add_clock_argument, now, peak_growth_mib, set_clock  # noqa: E402
 
 
 def _loss(out, target):
@@ -44,9 +50,9 @@ def interleaved(fns: dict, reps: int) -> dict[str, list[float]]:
     for r in range(reps):
         order = list(fns) if r % 2 == 0 else list(fns)[::-1]
         for k in order:
-            t0 = time.perf_counter()
+            t0 = now()
             fns[k]()
-            times[k].append(time.perf_counter() - t0)
+            times[k].append(now() - t0)
     return times
 
 
@@ -73,51 +79,95 @@ def run_tiny(opts) -> None:
         print(f"  {name:22s} {statistics.median(t):7.2f} s   x{statistics.median(t) / base:.2f} of raft_stereo_tiny")
 
 
-def run_authors(opts) -> None:
+def build_authors_pair(family: str, path: str):
+    """(theirs, ours) at the authors' defaults (max_disp 192) with the same seeded weights."""
     import make_igev_fixture as fx
 
     from cststereo.models import create_model
     from cststereo.models.checkpoint import seeded_tensor
 
-    h, w = (int(v) for v in opts.size.lower().split("x"))
+    igev, _ = fx.import_authors(Path(path))
+    args = argparse.Namespace(**{**fx.AUTHORS_DEFAULTS, "max_disp": 192})
+    theirs = igev.IGEVStereo(args)
+    sd = {k: seeded_tensor(k, tuple(v.shape), v.dtype) for k, v in theirs.state_dict().items()}
+    theirs.load_state_dict(sd)
+    ours = create_model({"igev": "igev_stereo", "selective": "selective_igev"}[family])
+    ours.load_state_dict(sd)
+    return theirs, ours
+
+
+def authors_inputs(size: str):
+    h, w = (int(v) for v in size.lower().split("x"))
     torch.manual_seed(0)
     left = torch.rand(1, 3, h, w) * 255
-    right = torch.roll(left, -8, dims=3)
-    target = torch.full((1, 1, h, w), 8.0)
-    for family, path, ours_name in (("igev", opts.igev, "igev_stereo"), ("selective", opts.selective,
-                                                                          "selective_igev")):
-        igev, _ = fx.import_authors(Path(path))
-        args = argparse.Namespace(**{**fx.AUTHORS_DEFAULTS, "max_disp": 192})
-        theirs = igev.IGEVStereo(args)
-        sd = {k: seeded_tensor(k, tuple(v.shape), v.dtype) for k, v in theirs.state_dict().items()}
-        theirs.load_state_dict(sd)
-        ours = create_model(ours_name)
-        ours.load_state_dict(sd)
+    return left, torch.roll(left, -8, dims=3), torch.full((1, 1, h, w), 8.0)
 
-        def fwd_theirs():
-            with torch.no_grad():
-                theirs.eval()(left, right, iters=opts.iters, test_mode=True)
 
-        def fwd_ours():
-            with torch.no_grad():
-                ours.eval()(left, right, iters=opts.iters)
+def authors_steps(theirs, ours, left, right, target, iters: int) -> dict:
+    """name -> one call. forward: theirs test_mode (last iteration upsampled, no init-disparity
+    upsampling), ours upsample_iters=1 (the same work) and ours with every iteration upsampled."""
 
-        def train_theirs():
-            theirs.train().zero_grad(set_to_none=True)
-            init, preds = theirs(left, right, iters=opts.iters)
-            (sum((p - target).abs().mean() for p in preds)
-             + torch.nn.functional.smooth_l1_loss(init, target)).backward()
+    def fwd_theirs():
+        with torch.no_grad():
+            theirs.eval()(left, right, iters=iters, test_mode=True)
 
-        def train_ours():
-            ours.train().zero_grad(set_to_none=True)
-            _loss(ours(left, right, iters=opts.iters), target).backward()
+    def fwd_ours(keep=1):
+        with torch.no_grad():
+            ours.eval()(left, right, iters=iters, upsample_iters=keep)
 
-        for phase, fns in (("forward", {"theirs": fwd_theirs, "ours": fwd_ours}),
-                           ("train", {"theirs": train_theirs, "ours": train_ours})):
+    def train_theirs():
+        theirs.train().zero_grad(set_to_none=True)
+        init, preds = theirs(left, right, iters=iters)
+        (sum((p - target).abs().mean() for p in preds)
+         + torch.nn.functional.smooth_l1_loss(init, target)).backward()
+
+    def train_ours():
+        ours.train().zero_grad(set_to_none=True)
+        _loss(ours(left, right, iters=iters), target).backward()
+
+    return {"forward": {"theirs": fwd_theirs, "ours": fwd_ours, "ours_all_iters": lambda: fwd_ours(None)},
+            "train": {"theirs": train_theirs, "ours": train_ours}}
+
+
+def authors_child(opts) -> None:
+    """Subprocess mode: the peak RSS growth of one call of one (model, phase), MiB, as JSON."""
+    path = opts.igev if opts.family == "igev" else opts.selective
+    theirs, ours = build_authors_pair(opts.family, path)
+    fn = authors_steps(theirs, ours, *authors_inputs(opts.size), opts.iters)[opts.phase][opts.child]
+    print(json.dumps({"peak_growth_mib": peak_growth_mib(fn)}))
+
+
+def authors_peak(opts, family: str, phase: str, which: str) -> float:
+    cmd = [sys.executable, __file__, "authors", "--igev", str(opts.igev), "--selective", str(opts.selective),
+           "--size", opts.size, "--iters", str(opts.iters), "--threads", str(opts.threads),
+           "--family", family, "--phase", phase, "--child", which]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])["peak_growth_mib"]
+
+
+def run_authors(opts) -> None:
+    left, right, target = authors_inputs(opts.size)
+    print(f"authors' defaults (max_disp 192), 1x{opts.size}, {opts.iters} iterations, {opts.threads} thread(s), "
+          f"{opts.reps} interleaved reps, clock {opts.clock}, torch {torch.__version__}")
+    for family, path in (("igev", opts.igev), ("selective", opts.selective)):
+        theirs, ours = build_authors_pair(family, path)
+        with torch.no_grad():
+            a = theirs.eval()(left, right, iters=opts.iters, test_mode=True)
+            b = ours.eval()(left, right, iters=opts.iters, upsample_iters=1).disp
+        print(f"{family}: same weights and input, max |ours - theirs| = {float((a - b).abs().max()):.2e} px")
+        for phase, fns in authors_steps(theirs, ours, left, right, target, opts.iters).items():
             t = interleaved(fns, opts.reps)
-            a, b = statistics.median(t["theirs"]), statistics.median(t["ours"])
-            print(f"{family:9s} {phase:7s} {h}x{w}, {opts.iters} iterations: theirs {a:6.2f} s, ours {b:6.2f} s, "
-                  f"ratio ours/theirs {b / a:.2f}")
+            med = {k: statistics.median(v) for k, v in t.items()}
+            line = (f"{family:9s} {phase:7s} theirs {med['theirs']:6.3f} s, ours {med['ours']:6.3f} s, "
+                    f"ratio ours/theirs {med['ours'] / med['theirs']:.2f}")
+            if "ours_all_iters" in med:
+                line += (f" (every iteration upsampled: {med['ours_all_iters']:6.3f} s, "
+                         f"ratio {med['ours_all_iters'] / med['theirs']:.2f})")
+            if not opts.no_memory:
+                mem = {k: authors_peak(opts, family, phase, k) for k in ("ours", "theirs")}
+                line += (f"; peak memory ours {mem['ours']:.0f} MiB, theirs {mem['theirs']:.0f} MiB, "
+                         f"ratio {mem['ours'] / max(mem['theirs'], 1e-9):.2f}")
+            print(line, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,9 +179,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--iters", type=int, default=4)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--no-memory", action="store_true", help="authors mode: skip the peak-memory subprocesses")
+    parser.add_argument("--family", choices=["igev", "selective"], help=argparse.SUPPRESS)
+    parser.add_argument("--phase", choices=["forward", "train"], help=argparse.SUPPRESS)
+    parser.add_argument("--child", choices=["ours", "ours_all_iters", "theirs"], help=argparse.SUPPRESS)
+    add_clock_argument(parser)
     opts = parser.parse_args(argv)
+    set_clock(opts.clock)
     torch.set_num_threads(opts.threads)
-    if opts.mode == "tiny":
+    if opts.child:
+        authors_child(opts)
+    elif opts.mode == "tiny":
         run_tiny(opts)
     else:
         if not (opts.igev and opts.selective):

@@ -26,10 +26,8 @@ our model; the compile time of each phase is printed, it is paid once per input 
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -42,7 +40,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_clock_argument, now, set_clock  # noqa: E402
+from _common import add_clock_argument, now, peak_growth_mib, set_clock  # noqa: E402
 
 CONFIGS = {
     "default": ("raft_stereo", {}),
@@ -152,39 +150,16 @@ def time_interleaved(models: dict, phase: str, inputs, iters: int, reps: int) ->
     return times
 
 
-def _status_kib(field: str) -> int | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        pass
-    return None
-
-
 def child(opts) -> None:
-    """Subprocess mode: one phase of one model; print the peak RSS growth over that phase, MiB.
-
-    Linux: the peak (VmHWM) is reset through /proc/self/clear_refs once the model and inputs
-    exist, so the figure is the peak of the first step above the resident size before it (the
-    memory the step takes from the system, one-time kernel caches included). Elsewhere:
-    the growth of ru_maxrss (0 when an earlier peak, e.g. model building, was higher).
-    """
+    """Subprocess mode: one phase of one model; print the peak RSS growth over that phase, MiB
+    (``_common.peak_growth_mib``: measured once the model and inputs exist)."""
     torch.set_num_threads(opts.threads)
     theirs, ours = build_pair(opts.ref, opts.config, opts.corr)
     model = ours if opts.child == "ours" else theirs
     h, w = opts.size
     inputs = make_inputs(opts.batch, h, w)
-    gc.collect()
-    before = _status_kib("VmRSS")
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-        reset = True
-    except OSError:
-        reset, before = False, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    step(opts.child, model, opts.phase, *inputs, opts.iters)
-    after = _status_kib("VmHWM") if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"peak_growth_mib": (after - before) / 1024.0}))
+    growth = peak_growth_mib(lambda: step(opts.child, model, opts.phase, *inputs, opts.iters))
+    print(json.dumps({"peak_growth_mib": growth}))
 
 
 def peak_memory(opts, which: str, phase: str) -> float:
