@@ -38,6 +38,7 @@ def test_few_step_selftrain_from_the_cli_logs_the_cap_share(tiny_ckpts, name, tm
     assert rc == 0, capsys.readouterr().err
     steps = [r for r in _rows(out) if "loss" in r and r.get("step", 0) >= 1]
     assert steps and all(0.0 <= r["cap_exceed_frac"] <= 1.0 for r in steps)
+    assert all(r["init_loss"] >= 0.0 for r in steps)  # the initial disparity learns from the pseudo-labels too
     assert (out / "student.safetensors").is_file()
 
 

@@ -61,6 +61,24 @@ def test_selftrain_loss_hand_values_pixels_and_weights():
     assert float(loss_all.detach()) == pytest.approx((0 + 4 + 2 + 4) / 4)
 
 
+def test_selftrain_loss_init_disparity_term_hand_values():
+    """IGEV's initial disparity: smooth L1 (beta 1) weighted by w * m, same denominator."""
+    pseudo = t([[1.0, 2.0], [3.0, 4.0]])
+    weight = t([[1.0, 0.5], [0.25, 1.0]])
+    inside = torch.tensor([[True, True], [True, False]]).view(1, 1, 2, 2)
+    pred = pseudo.clone()  # the iterations are exact: only the init term counts
+    init = t([[1.5, 5.0], [3.0, 0.0]]).requires_grad_()  # |e| = 0.5 (quadratic), 3 (linear), 0, outside
+    loss, m = selftrain_loss([pred], pseudo, weight, inside, init_up=init, init_weight=2.0)
+    term = (1.0 * 0.5 * 0.5 ** 2 + 0.5 * (3 - 0.5)) / 3
+    assert m["init_loss"] == pytest.approx(term, rel=1e-6)
+    assert float(loss.detach()) == pytest.approx(2.0 * term, rel=1e-6)
+    loss.backward()
+    expect = 2.0 * t([[1.0 * 0.5, 0.5 * 1.0], [0.0, 0.0]]) / 3
+    torch.testing.assert_close(init.grad, expect)
+    plain, m0 = selftrain_loss([pred], pseudo, weight, inside, init_up=init, init_weight=0.0)
+    assert float(plain) == 0.0 and "init_loss" not in m0
+
+
 def test_selftrain_gradient_only_into_the_student():
     pseudo = t([[1.0, 2.0], [3.0, 4.0]]).requires_grad_()
     weight = t([[1.0, 0.5], [0.2, 0.0]]).requires_grad_()

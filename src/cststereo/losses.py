@@ -88,7 +88,8 @@ def init_disparity_loss(init_up: torch.Tensor, gt: torch.Tensor, valid: torch.Te
 
 def selftrain_loss(disp_iters: Sequence[torch.Tensor], pseudo: torch.Tensor, weight: torch.Tensor,
                    inside_mask: torch.Tensor | None = None, gamma: float = 0.9,
-                   normalize: str = "pixels", adjust_gamma: bool = True, dist=None
+                   normalize: str = "pixels", adjust_gamma: bool = True, dist=None,
+                   init_up: torch.Tensor | None = None, init_weight: float = 1.0
                    ) -> tuple[torch.Tensor, dict[str, float]]:
     """Consistency-weighted self-training loss (method.md 4, paper Eq. 6).
 
@@ -99,6 +100,10 @@ def selftrain_loss(disp_iters: Sequence[torch.Tensor], pseudo: torch.Tensor, wei
     ``/ max(sum(w * m), 1e-6)`` (``"weights"``), then gamma-weighted over iterations.
     Metrics: loss, mean_weight (over m), frac_weight_gt_0.5, l1 (unweighted, final, over m).
     ``dist``: as in :func:`sequence_loss` (the denominator is that of the global batch).
+    ``init_up``: a model's B,1,H,W up-sampled initial disparity (IGEV's geometry-volume estimate,
+    whose classifier the iterations never reach): adds ``init_weight * sum(w * m * smoothL1_1(
+    init_up - P^O)) / denom`` (the supervised recipe's init loss, weighted like the iterations;
+    metric ``init_loss``).
     """
     _check_iters(disp_iters, pseudo, "pseudo")
     check_shape("weight", weight, tuple(pseudo.shape))
@@ -116,6 +121,11 @@ def selftrain_loss(disp_iters: Sequence[torch.Tensor], pseudo: torch.Tensor, wei
     weights = iteration_weights(len(disp_iters), gamma, adjust_gamma)
     loss = sum(g * (wm * (d.float() - target).abs()).sum() / denom
                for g, d in zip(weights, disp_iters))
+    init_term = None
+    if init_up is not None and init_weight:
+        check_shape("init_up", init_up, tuple(pseudo.shape))
+        init_term = (wm * F.smooth_l1_loss(init_up.float(), target, beta=1.0, reduction="none")).sum() / denom
+        loss = loss + init_weight * init_term
     with torch.no_grad():
         n_in = float(m.sum().clamp(min=1.0))
         metrics = {
@@ -124,4 +134,6 @@ def selftrain_loss(disp_iters: Sequence[torch.Tensor], pseudo: torch.Tensor, wei
             "frac_weight_gt_0.5": float(((w > 0.5).float() * m).sum()) / n_in,
             "l1": float(((disp_iters[-1].float() - target).abs() * m).sum()) / n_in,
         }
+        if init_term is not None:
+            metrics["init_loss"] = float(init_term)
     return loss, metrics

@@ -65,6 +65,9 @@ class SelfTrainConfig(OptimConfig):
     cache: bool = True
     teacher_input: Literal["full", "crop"] = "full"
     normalize: Literal["pixels", "weights"] = "pixels"
+    # models with an initial disparity (IGEV-Stereo / Selective-IGEV): weight of the same weighted
+    # pseudo-label loss (smooth L1) on it, as the supervised recipe's init loss; 0 leaves it out
+    init_loss_weight: float = 1.0
     seed: int = 0
     save_every: int = 500
     log_every: int = 10
@@ -227,7 +230,8 @@ class SelfTrainStep:
         with self.cfg.autocast(self.device):
             out = self.student(left, right, iters=self.iters)
         loss, logs = selftrain_loss([d.float() for d in out.disp_iters], target, weight, gamma=self.cfg.gamma,
-                                    normalize=self.cfg.normalize, dist=self.dist if self.dist.enabled else None)
+                                    normalize=self.cfg.normalize, dist=self.dist if self.dist.enabled else None,
+                                    init_up=out.aux.get("init_disp_up"), init_weight=self.cfg.init_loss_weight)
         for key in ("w_rc", "w_ic", "w_soft"):
             if all(key in m for m in maps):
                 logs[f"mean_{key}"] = float(torch.stack([m[key] for m in maps]).mean())
