@@ -64,3 +64,17 @@ def peak_growth_mib(fn) -> float:
     fn()
     after = _status_kib("VmHWM") if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return (after - before) / 1024.0
+
+
+def ours_theirs_line(prefix: str, med: dict[str, float], mem: dict[str, float] | None = None) -> str:
+    """One result line of an ours-vs-authors benchmark: medians (s) of ``ours`` and ``theirs``, the
+    ratio, the every-iteration figure when ``med`` has ``ours_all_iters``, peak memory if given (MiB)."""
+    line = (f"{prefix} ours {med['ours']:.3f} s  theirs {med['theirs']:.3f} s  "
+            f"ratio ours/theirs {med['ours'] / med['theirs']:.3f}")
+    if "ours_all_iters" in med:
+        line += (f"  (ours, every iteration upsampled: {med['ours_all_iters']:.3f} s, "
+                 f"ratio {med['ours_all_iters'] / med['theirs']:.3f})")
+    if mem:
+        line += (f"  peak RSS growth ours {mem['ours']:.0f} MiB  theirs {mem['theirs']:.0f} MiB  "
+                 f"ratio {mem['ours'] / max(mem['theirs'], 1e-9):.2f}")
+    return line

@@ -33,7 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_clock_argument, now, peak_growth_mib, set_clock  # noqa: E402
+from _common import add_clock_argument, now, ours_theirs_line, peak_growth_mib, set_clock  # noqa: E402
 
 
 def _loss(out, target):
@@ -158,15 +158,8 @@ def run_authors(opts) -> None:
         for phase, fns in authors_steps(theirs, ours, left, right, target, opts.iters).items():
             t = interleaved(fns, opts.reps)
             med = {k: statistics.median(v) for k, v in t.items()}
-            line = (f"{family:9s} {phase:7s} theirs {med['theirs']:6.3f} s, ours {med['ours']:6.3f} s, "
-                    f"ratio ours/theirs {med['ours'] / med['theirs']:.2f}")
-            if "ours_all_iters" in med:
-                line += (f" (every iteration upsampled: {med['ours_all_iters']:6.3f} s, "
-                         f"ratio {med['ours_all_iters'] / med['theirs']:.2f})")
-            if not opts.no_memory:
-                mem = {k: authors_peak(opts, family, phase, k) for k in ("ours", "theirs")}
-                line += (f"; peak memory ours {mem['ours']:.0f} MiB, theirs {mem['theirs']:.0f} MiB, "
-                         f"ratio {mem['ours'] / max(mem['theirs'], 1e-9):.2f}")
+            mem = None if opts.no_memory else {k: authors_peak(opts, family, phase, k) for k in ("ours", "theirs")}
+            line = ours_theirs_line(f"{family:9s} {phase:7s}", med, mem)
             print(line, flush=True)
 
 

@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_clock_argument, now, peak_growth_mib, set_clock  # noqa: E402
+from _common import add_clock_argument, now, ours_theirs_line, peak_growth_mib, set_clock  # noqa: E402
 
 CONFIGS = {
     "default": ("raft_stereo", {}),
@@ -226,14 +226,8 @@ def main(argv: list[str] | None = None) -> int:
             models["ours_all_iters"] = run_ours
         times = time_interleaved(models, phase, (inputs, ours_inputs), opts.iters, opts.reps)
         med = {k: statistics.median(v) for k, v in times.items()}
-        line = (f"{phase:8s} ours {med['ours']:.3f} s  theirs {med['theirs']:.3f} s  "
-                f"ratio ours/theirs {med['ours'] / med['theirs']:.3f}")
-        if "ours_all_iters" in med:
-            line += (f"  (ours with every iteration upsampled {med['ours_all_iters']:.3f} s, "
-                     f"ratio {med['ours_all_iters'] / med['theirs']:.3f})")
-        if not opts.no_memory:
-            mem = {k: peak_memory(opts, k, phase) for k in ("ours", "theirs")}
-            line += f"  peak RSS growth ours {mem['ours']:.0f} MiB  theirs {mem['theirs']:.0f} MiB"
+        mem = None if opts.no_memory else {k: peak_memory(opts, k, phase) for k in ("ours", "theirs")}
+        line = ours_theirs_line(f"{phase:8s}", med, mem)
         print(line, flush=True)
     return 0
 
