@@ -99,14 +99,18 @@ PRESETS: dict[str, TrainConfig] = {
                               stretch_prob=0.5, max_stretch=0.1),
         save_every=250, log_every=10, num_workers=1, ema_decay=0.998,
     ),
-    # The same recipe for the tiny IGEV models (the shipped selective_igev_tiny-synth is trained with it):
-    # max_disp 96 covers the source domain's disparities at this size with a margin.
+    # The tiny IGEV models on CPU (the shipped selective_igev_tiny-synth is trained with it): from
+    # scratch on the mixture that raft_stereo_tiny-synth ends on (source_wide 0.75 + source 0.25),
+    # 1400 steps (about an hour on 2 cores: a step costs ~2.5x raft_stereo_tiny's), otherwise the
+    # tiny-synth recipe. max_disp 96 covers source_wide's disparities (<= a third of 256 px).
     **{f"tiny-synth-{fam}": TrainConfig(
         model=name,
-        datasets=(DatasetSpec("synthetic", {"preset": "source", "n": 1_000_000, "size": [128, 256]}, 1.0),),
-        val_dataset=DatasetSpec("synthetic", {"preset": "source", "n": 32, "size": [128, 256], "seed": 999}),
-        val_every=250,
-        batch_size=4, steps=3000, lr=4e-4, weight_decay=1e-5, pct_start=0.05, train_iters=8, init_max_disp=96.0,
+        datasets=(DatasetSpec("synthetic", {"preset": "source_wide", "n": 1_000_000, "size": [128, 256]}, 0.75),
+                  DatasetSpec("synthetic", {"preset": "source", "n": 1_000_000, "size": [128, 256],
+                                            "seed": 1}, 0.25)),
+        val_dataset=DatasetSpec("synthetic", {"preset": "source_wide", "n": 32, "size": [128, 256], "seed": 999}),
+        val_every=200,
+        batch_size=4, steps=1400, lr=4e-4, weight_decay=1e-5, pct_start=0.05, train_iters=8, init_max_disp=96.0,
         augment=AugmentConfig(crop=(96, 192), min_log2_scale=-0.2, max_log2_scale=0.2,
                               stretch_prob=0.5, max_stretch=0.1),
         save_every=250, log_every=10, num_workers=1, ema_decay=0.998,
