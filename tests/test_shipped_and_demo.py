@@ -25,16 +25,24 @@ def test_shipped_checkpoint_is_self_describing_and_small():
     assert {"synthetic_source_test", "motorcycle_half"} <= set(meta["metrics"])
 
 
-def test_trained_model_is_positive_and_much_better_than_untrained():
-    ds = build_dataset("synthetic", preset="source", n=3, size=(128, 256), seed=4242)
-    model = load_checkpoint(SHIPPED)
+@pytest.mark.parametrize("name,model_name,max_mb", [(SHIPPED, "raft_stereo_tiny", 6),
+                                                     ("selective_igev_tiny-synth", "selective_igev_tiny", 10)])
+def test_every_shipped_model_is_positive_self_describing_and_beats_random_weights(name, model_name, max_mb):
+    """Each shipped checkpoint: small, loadable by name, its metadata says how it was made, and on
+    held-out synthetic source pairs it is far better than the same network untrained."""
+    path = resolve_checkpoint(name)
+    assert path.stat().st_size < max_mb * 1e6
+    meta = read_checkpoint_metadata(path)
+    assert meta["model"] == model_name and meta["step"] > 0 and "reproduce" in meta["extra"]
+    ds = build_dataset("synthetic", preset="source", n=2, size=(128, 256), seed=4242)
+    model = load_checkpoint(name)
+    assert model.name == model_name and not model.training
     trained = evaluate(model, ds, benchmark=None, progress=False)["tables"]["all"]["epe"]
     torch.manual_seed(0)
-    untrained = evaluate(create_model("raft_stereo_tiny"), ds, benchmark=None, progress=False)["tables"]["all"]["epe"]
+    untrained = evaluate(create_model(model_name), ds, benchmark=None, progress=False)["tables"]["all"]["epe"]
     assert trained < 0.5 * untrained, (trained, untrained)
     with torch.no_grad():
-        s = ds[0]
-        d = model(s.left[None], s.right[None]).disp
+        d = model(ds[0].left[None], ds[0].right[None]).disp
     assert float((d > 0).float().mean()) > 0.99
 
 
