@@ -77,6 +77,18 @@ def test_save_is_atomic(tiny, tmp_path, monkeypatch):
     assert path.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["m.safetensors"]
 
 
+def test_saved_checkpoint_has_the_mode_of_any_new_file(tiny, tmp_path):
+    """The temp file behind the atomic write is 0600; the checkpoint must not keep that mode."""
+    old = os.umask(0o022)
+    try:
+        path = save_checkpoint(tmp_path / "m.safetensors", tiny, step=1)
+        plain = tmp_path / "plain"
+        plain.write_bytes(b"")
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777 == 0o644
+
+
 def test_metadata_must_be_json(tiny, tmp_path):
     with pytest.raises(ConfigError, match="JSON"):
         save_checkpoint(tmp_path / "m.safetensors", tiny, extra={"bad": object()})

@@ -84,6 +84,9 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, *, step: int = 0,
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a checkpoint gets the mode of any new file
     try:
         save_file(tensors, tmp, metadata=header)
         with open(tmp, "rb") as fh:
