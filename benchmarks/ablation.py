@@ -71,7 +71,9 @@ def main() -> None:
     ap.add_argument("--target", default="target_real", help="synthetic target preset")
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--work", default="runs/ablation")
-    ap.add_argument("--rows", default=None, help="comma-separated row names to run (default: all)")
+    ap.add_argument("--rows", default=None,
+                    help="row names to run, separated by ';' (names hold commas), e.g. "
+                         "\"baseline;ST, soft filter (CST)\" (default: all)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -100,7 +102,10 @@ def main() -> None:
                                                 DatasetSpec(train_spec.name, train_spec.kwargs, 0.5)),
                            batch_size=4, crop=(96, 192), steps=args.steps, ema_every=DEFAULT_K,
                            save_every=args.steps, log_every=10, teacher_input=args.teacher_input)
-    wanted = None if not args.rows else {r.strip() for r in args.rows.split(",")}
+    wanted = None if not args.rows else {r.strip() for r in args.rows.split(";") if r.strip()}
+    unknown = sorted((wanted or set()) - {name for name, _, _ in ROWS})
+    if unknown:
+        sys.exit(f"ablation: unknown row(s) {unknown}; rows: {'; '.join(name for name, _, _ in ROWS)}")
     t0 = time.time()
     results, not_run = {}, []
     for name, table, over in ROWS:
@@ -148,7 +153,7 @@ def render(results: dict, not_run: list[str], args, elapsed: float, commit: str)
     lines = ["# Ablations at small scale (paper Tables 1-3)", "",
              f"Command: `python benchmarks/ablation.py --threads {args.threads} --seeds {args.seeds} "
              f"--steps {args.steps} --budget-min {args.budget_min:g} --target {args.target}`  ",
-             f"Commit: `{commit}`; runtime {elapsed / 60:.1f} min on 2 CPU cores; start: `{args.checkpoint}`.  ",
+             f"Commit: `{commit}`; runtime {elapsed / 60:.1f} min on {args.threads} CPU thread(s); start: `{args.checkpoint or args.model + '-synth'}`.  ",
              f"Each self-training row: {args.steps} steps, batch 4 crops of 96x192, lr 1e-4 one-cycle, "
              f"EMA lambda 0.99, K = {DEFAULT_K} unless the row says otherwise, scales 1.5/1/0.75, teacher on "
              f"the {'crops' if args.teacher_input == 'crop' else 'full images'}; unlabelled "
