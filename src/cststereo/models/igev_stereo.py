@@ -59,9 +59,10 @@ class IGEVStereo(StereoModel):
     ``aux`` of the output (on the PADDED 1/4 grid unless said otherwise): ``disp_lowres_iters``
     (B,1,h,w per iteration, 1/4 px), ``init_disp`` (B,1,h,w, the soft-argmax of the geometry
     volume, 1/4 px), ``init_disp_up`` (B,1,H,W full-res px, UNPADDED, context-upsampled like the
-    authors' train-mode output; absent in eval mode when ``upsample_iters`` < ``iters``), ``disp_prob`` (B,D,h,w, the geometry volume's distribution over
-    bins 0..D-1, used by DDE), ``factor`` 4, ``fmap1``/``fmap2`` (B,96,h,w matching features),
-    ``corr_scale`` 1.0 (the all-pairs correlation is an unnormalised dot product), ``max_disp``.
+    authors' train-mode output; absent in eval mode when ``upsample_iters`` < ``iters``),
+    ``disp_prob`` (B,D,h,w, the geometry volume's distribution over bins 0..D-1, used by DDE),
+    ``factor`` 4, ``fmap1``/``fmap2`` (B,96,h,w matching features), ``corr_scale`` 1.0 (the
+    all-pairs correlation is an unnormalised dot product), ``max_disp``.
     """
 
     name = "igev_stereo"
