@@ -175,7 +175,7 @@ def render(results: dict, not_run: list[str], args, elapsed: float, commit: str)
                          f"{col('synthetic_target', 'bad2')} | {col('motorcycle', 'epe')} | "
                          f"{col('motorcycle', 'bad2')} | {col('motorcycle', 'd1')} |")
         lines.append("")
-        if table == "1":
+        if table == "1" and "baseline" in results:
             lines += ["The baseline has no spread: it is one deterministic evaluation of the shared start.", ""]
     if not_run:
         lines += ["## Not run", ""] + [f"- {n}" for n in not_run] + [""]
