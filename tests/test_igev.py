@@ -173,6 +173,54 @@ def test_max_disp_and_options_are_validated():
     assert (tiny.max_disp, tiny.n_gru_layers, tiny.config["hidden_dims"], tiny.train_iters) == (96, 2, [48] * 3, 8)
 
 
+def test_feature_width_and_compact_context_of_the_tiny_presets(tmp_path):
+    """MobileNetV2 x0.5 has timm's rounded widths and about a quarter of the x1 parameters; the
+    tiny presets leave out the context layers their 2 GRU levels never read; bad widths are refused;
+    a checkpoint written before these options existed (config without them) loads as x1."""
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from cststereo.models import load_checkpoint, save_checkpoint
+    from cststereo.models.igev_blocks import MobileNetV2Feature, mobilenet_channels
+
+    # timm's make_divisible(c * 0.5, 8): 16, 8, 16, 16, 32, 48, 80 (0.9 rule lifts 12 -> 16)
+    assert [mobilenet_channels(c, 0.5) for c in (32, 16, 24, 32, 64, 96, 160)] == [16, 8, 16, 16, 32, 48, 80]
+    assert [mobilenet_channels(c, 1.0) for c in (32, 16, 24, 32, 64, 96, 160)] == [32, 16, 24, 32, 64, 96, 160]
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    wide, half = MobileNetV2Feature(1.0), MobileNetV2Feature(0.5)
+    assert wide.out_channels == (48, 64, 192, 160) and half.out_channels == (32, 32, 96, 80)
+    assert 0.2 < count(half) / count(wide) < 0.3
+    x = torch.rand(2, 3, 64, 96) * 2 - 1
+    shapes = [tuple(f.shape) for f in half.eval()(x)]
+    assert shapes == [(2, 32, 16, 24), (2, 32, 8, 12), (2, 96, 4, 6), (2, 80, 2, 3)]
+
+    tiny = create_model("selective_igev_tiny")
+    assert (tiny.config["feature_width"], tiny.config["full_context"]) == (0.5, False)
+    keys = set(tiny.state_dict())
+    assert not any(k.startswith(("cnet.layer5.", "cnet.outputs16.")) for k in keys)
+    full = create_model("selective_igev_tiny", feature_width=1.0, full_context=True)
+    assert {k for k in full.state_dict() if k.startswith(("cnet.layer5.", "cnet.outputs16."))}
+    assert count(tiny) < 0.65 * count(full)
+    left = torch.rand(1, 3, 64, 96) * 255
+    with torch.no_grad():
+        assert tiny.eval()(left, torch.roll(left, -3, dims=3), iters=2).disp.shape == (1, 1, 64, 96)
+    for bad in (0.1, 3, True, "0.5"):
+        with pytest.raises(ConfigError, match="feature_width must be a number"):
+            create_model("igev_stereo_tiny", feature_width=bad)
+
+    # an old checkpoint: its stored config has no feature_width / full_context
+    path = save_checkpoint(tmp_path / "old.safetensors", full)
+    with safe_open(str(path), "pt") as f:
+        meta = json.loads(f.metadata()["cststereo"])
+    for k in ("feature_width", "full_context"):
+        del meta["config"][k]
+    save_file(load_file(str(path)), str(tmp_path / "older.safetensors"), metadata={"cststereo": json.dumps(meta)})
+    old = load_checkpoint(tmp_path / "older.safetensors")
+    assert (old.config["feature_width"], old.config["full_context"], count(old)) == (1.0, True, count(full))
+
+
 def test_small_images_and_train_mode_batch_of_one_get_clear_errors():
     model = create_model("igev_stereo_tiny").eval()
     left = torch.rand(1, 3, 31, 64) * 255
@@ -271,7 +319,7 @@ def test_briefly_trained_tiny_models_predict_positive_disparity_and_learn(name):
     model = create_model(name, max_disp=64, train_iters=3)
     before, _ = test_epe(model)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
-    for _ in range(12):
+    for _ in range(24):  # 12 steps left the ratio anywhere in 0.43..0.85, by the init
         model.train()
         out = model(left, right)
         loss, _ = sequence_loss(out.disp_iters, gt, valid, max_disp=64)

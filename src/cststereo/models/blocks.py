@@ -228,20 +228,26 @@ class MultiBasicEncoder(_Trunk):
     ``outputs08/16/32`` are the heads at 1/f, 1/2f, 1/4f (the authors' names, whatever f is;
     IGEV-Stereo calls the same heads ``outputs04/08/16``: ``head_names``);
     index 0 of each pair feeds the GRU hidden state, index 1 the context.
-    layer4, layer5 and the coarsest heads are always built (their weights are in every checkpoint).
+    By default layer4, layer5 and the coarsest heads are always built (their weights are in every
+    checkpoint of the authors'); ``levels`` 1 or 2 builds only what that many GRU levels read.
     """
 
     def __init__(self, *, hidden_dim: int, norm: str, downsample: int, widths: tuple[int, ...],
-                 head_names: tuple[str, str, str] = ("outputs08", "outputs16", "outputs32")):
+                 head_names: tuple[str, str, str] = ("outputs08", "outputs16", "outputs32"), levels: int = 3):
         super().__init__()
         w3, w4 = widths[2], widths[3]
         self._build_trunk(widths, norm, downsample)
-        self.layer4 = _stage(w3, w4, norm=norm, stride=2)
-        self.layer5 = _stage(w4, w4, norm=norm, stride=2)
         self.head_names = tuple(head_names)
+        self.levels = int(levels)
+        if self.levels >= 2:
+            self.layer4 = _stage(w3, w4, norm=norm, stride=2)
+        if self.levels >= 3:
+            self.layer5 = _stage(w4, w4, norm=norm, stride=2)
         setattr(self, head_names[0], nn.ModuleList([self._head(w3, hidden_dim, norm) for _ in range(2)]))
-        setattr(self, head_names[1], nn.ModuleList([self._head(w4, hidden_dim, norm) for _ in range(2)]))
-        setattr(self, head_names[2], nn.ModuleList([nn.Conv2d(w4, hidden_dim, 3, padding=1) for _ in range(2)]))
+        if self.levels >= 2:
+            setattr(self, head_names[1], nn.ModuleList([self._head(w4, hidden_dim, norm) for _ in range(2)]))
+        if self.levels >= 3:
+            setattr(self, head_names[2], nn.ModuleList([nn.Conv2d(w4, hidden_dim, 3, padding=1) for _ in range(2)]))
         init_encoder_weights(self)
 
     @staticmethod
@@ -251,7 +257,9 @@ class MultiBasicEncoder(_Trunk):
 
     def heads(self, x: torch.Tensor, num_layers: int) -> list[list[torch.Tensor]]:
         """Trunk output x (B,w3,h,w) -> [[hidden, context] per GRU level], finest first."""
-        fine, mid, coarse = (getattr(self, n) for n in self.head_names)
+        if num_layers > self.levels:
+            raise ValueError(f"this context encoder was built for {self.levels} GRU levels, asked for {num_layers}")
+        fine, mid, coarse = (getattr(self, n, None) for n in self.head_names)
         out = [[f(x) for f in fine]]
         if num_layers >= 2:
             y = self.layer4(x)

@@ -324,7 +324,7 @@ def check_compatible(model: nn.Module, state_dict: Mapping[str, torch.Tensor], *
 
 # ---------------------------------------------------------------------- loading
 def _build(model: Any, meta: dict[str, Any] | None, state_dict: Mapping[str, torch.Tensor], path: Path):
-    from cststereo.models.registry import create_model
+    from cststereo.models.registry import create_model, create_stored_model
 
     if meta is not None:
         if isinstance(model, str) and model != meta["model"]:
@@ -332,7 +332,7 @@ def _build(model: Any, meta: dict[str, Any] | None, state_dict: Mapping[str, tor
                               "or model=None")
         if isinstance(model, nn.Module):
             return model
-        return create_model(meta["model"], **meta["config"])
+        return create_stored_model(meta["model"], meta["config"])
     if isinstance(model, nn.Module):
         return model
     if isinstance(model, str):

@@ -185,30 +185,43 @@ def _mobilenet_stage(cin: int, repeats: int, stride: int, cout: int, first: bool
                            for i in range(repeats)])
 
 
+def mobilenet_channels(c: int, width: float) -> int:
+    """timm's channel rounding for a width multiplier: nearest multiple of 8, at least 8 and at
+    least 90 % of ``c * width`` (``width`` 1 leaves every MobileNetV2 channel count unchanged)."""
+    v = c * width
+    r = max(8, int(v + 4) // 8 * 8)
+    return r + 8 if r < 0.9 * v else r
+
+
 class MobileNetV2Feature(nn.Module):
     """The authors' ``Feature``: MobileNetV2 encoder + U-Net decoder.
 
-    B,3,H,W in [-1, 1] -> [x4 (48 ch, 1/4), x8 (64, 1/8), x16 (192, 1/16), x32 (160, 1/32)].
+    B,3,H,W in [-1, 1] -> [x4, x8, x16, x32] at 1/4 .. 1/32; with ``width`` 1 (the authors'
+    ``mobilenetv2_100``) they have 48, 64, 192, 160 channels (:attr:`out_channels`). ``width``
+    scales every encoder and decoder width like timm's ``mobilenetv2_<width*100>`` (0.5: 32, 32,
+    96, 80 channels, a quarter of the parameters); only width 1 loads the authors' checkpoints.
     """
 
-    out_channels = (48, 64, 192, 160)
-
-    def __init__(self):
+    def __init__(self, width: float = 1.0):
         super().__init__()
-        self.conv_stem = nn.Conv2d(3, 32, 3, stride=2, padding=1, bias=False)
-        self.bn1 = nn.BatchNorm2d(32)
+        ch = lambda c: mobilenet_channels(c, width)  # noqa: E731
+        stem = ch(32)
+        self.conv_stem = nn.Conv2d(3, stem, 3, stride=2, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(stem)
         self.act1 = nn.ReLU6()
-        stages, cin = [], 32
+        stages, cin, outs = [], stem, []
         for i, (repeats, stride, cout) in enumerate(_MOBILENET_STAGES):
-            stages.append(_mobilenet_stage(cin, repeats, stride, cout, first=i == 0))
-            cin = cout
+            stages.append(_mobilenet_stage(cin, repeats, stride, ch(cout), first=i == 0))
+            cin = ch(cout)
+            outs.append(cin)
         for k, (a, b) in enumerate(_SLICES):
             setattr(self, f"block{k}", nn.Sequential(*stages[a:b]))
-        chans = [16, 24, 32, 96, 160]
+        chans = [outs[0], outs[1], outs[2], outs[4], outs[5]]  # ends of block0..4 (authors: 16, 24, 32, 96, 160)
         self.deconv32_16 = Conv2x(chans[4], chans[3], instance=True)
         self.deconv16_8 = Conv2x(chans[3] * 2, chans[2], instance=True)
         self.deconv8_4 = Conv2x(chans[2] * 2, chans[1], instance=True)
         self.conv4 = BasicConvIN(chans[1] * 2, chans[1] * 2, kernel_size=3, stride=1, padding=1)
+        self.out_channels = (chans[1] * 2, chans[2] * 2, chans[3] * 2, chans[4])
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = self.act1(self.bn1(self.conv_stem(x)))

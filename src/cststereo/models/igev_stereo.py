@@ -55,6 +55,11 @@ class IGEVStereo(StereoModel):
         (authors: 64, 96, 128, 128).
     corr_levels / corr_radius: lookup pyramid (authors: 2, 4). n_gru_layers: 1..3 (2..3 selective).
     selective: Selective-IGEV's SRU + attention instead of IGEV's context-biased GRUs.
+    feature_width: width multiplier of the MobileNetV2 feature network (authors: 1; 0.5 has a
+        quarter of its 2.1 M parameters; only 1 loads the authors' checkpoints).
+    full_context: build the context encoder's layer5 and coarsest heads also when
+        ``n_gru_layers`` < 3 leaves them unused (the authors always do; False drops 0.2 M
+        parameters of the tiny configuration).
 
     ``aux`` of the output (on the PADDED 1/4 grid unless said otherwise): ``disp_lowres_iters``
     (B,1,h,w per iteration, 1/4 px), ``init_disp`` (B,1,h,w, the soft-argmax of the geometry
@@ -71,11 +76,13 @@ class IGEVStereo(StereoModel):
 
     def __init__(self, *, max_disp: int = 192, hidden_dims: Sequence[int] = (128, 128, 128),
                  context_widths: Sequence[int] = (64, 96, 128, 128), corr_levels: int = 2, corr_radius: int = 4,
-                 n_gru_layers: int = 3, selective: bool = False, train_iters: int = 22, eval_iters: int = 32):
+                 n_gru_layers: int = 3, selective: bool = False, train_iters: int = 22, eval_iters: int = 32,
+                 feature_width: float = 1.0, full_context: bool = True):
         config = dict(max_disp=max_disp, hidden_dims=[int(v) for v in hidden_dims],
                       context_widths=[int(v) for v in context_widths], corr_levels=int(corr_levels),
                       corr_radius=int(corr_radius), n_gru_layers=int(n_gru_layers), selective=bool(selective),
-                      train_iters=int(train_iters), eval_iters=int(eval_iters))
+                      train_iters=int(train_iters), eval_iters=int(eval_iters), feature_width=feature_width,
+                      full_context=bool(full_context))
         _validate(config)
         super().__init__(config)
         c = self.config
@@ -85,7 +92,8 @@ class IGEVStereo(StereoModel):
         hidden = c["hidden_dims"][0]
 
         self.cnet = MultiBasicEncoder(hidden_dim=hidden, norm="batch", downsample=2, widths=tuple(c["context_widths"]),
-                                      head_names=("outputs04", "outputs08", "outputs16"))
+                                      head_names=("outputs04", "outputs08", "outputs16"),
+                                      levels=3 if c["full_context"] else self.n_gru_layers)
         geo_channels = self.corr_levels * (2 * self.corr_radius + 1) * (GROUPS + 1)
         block = SelectiveUpdateBlock if self.selective else IGEVUpdateBlock
         self.update_block = block(hidden_dim=hidden, n_gru_layers=self.n_gru_layers, geo_channels=geo_channels)
@@ -95,20 +103,21 @@ class IGEVStereo(StereoModel):
         else:
             self.context_zqr_convs = nn.ModuleList(
                 [nn.Conv2d(hidden, hidden * 3, 3, padding=1) for _ in range(self.n_gru_layers)])
-        self.feature = MobileNetV2Feature()
+        self.feature = MobileNetV2Feature(width=c["feature_width"])
+        f4 = self.feature.out_channels[0] + 48  # the 1/4 features beside stem_4 (authors: 96)
         self.stem_2 = _stem(3, 32)
         self.stem_4 = _stem(32, 48)
         self.spx = nn.Sequential(nn.ConvTranspose2d(2 * 32, 9, kernel_size=4, stride=2, padding=1))
         self.spx_2 = Conv2x(24, 32, instance=True)
-        self.spx_4 = nn.Sequential(BasicConvIN(96, 24, kernel_size=3, stride=1, padding=1),
+        self.spx_4 = nn.Sequential(BasicConvIN(f4, 24, kernel_size=3, stride=1, padding=1),
                                    nn.Conv2d(24, 24, 3, 1, 1, bias=False), InstanceNorm2d(24), nn.ReLU())
         self.spx_2_gru = Conv2x(32, 32, instance=False)
         self.spx_gru = nn.Sequential(nn.ConvTranspose2d(2 * 32, 9, kernel_size=4, stride=2, padding=1))
-        self.conv = BasicConvIN(96, 96, kernel_size=3, padding=1, stride=1)
+        self.conv = BasicConvIN(f4, 96, kernel_size=3, padding=1, stride=1)
         self.desc = nn.Conv2d(96, 96, kernel_size=1, padding=0, stride=1)
         self.corr_stem = BasicConv(GROUPS, GROUPS, is_3d=True, kernel_size=3, stride=1, padding=1)
-        self.corr_feature_att = FeatureAtt(GROUPS, 96)
-        self.cost_agg = Hourglass(GROUPS, MobileNetV2Feature.out_channels[1:])
+        self.corr_feature_att = FeatureAtt(GROUPS, f4)
+        self.cost_agg = Hourglass(GROUPS, self.feature.out_channels[1:])
         self.classifier = nn.Conv3d(GROUPS, 1, 3, 1, 1, bias=False)
 
     def freeze_bn(self) -> None:
@@ -140,7 +149,7 @@ class IGEVStereo(StereoModel):
         feats = self.feature(both)  # [x4, x8, x16, x32], each 2B,...
         stem_2 = self.stem_2(both)
         stem_4 = self.stem_4(stem_2)
-        f0 = torch.cat([feats[0], stem_4], dim=1)  # 2B,96,h,w
+        f0 = torch.cat([feats[0], stem_4], dim=1)  # 2B,96,h,w (feature_width 1)
         match = self.desc(self.conv(f0))
         match_left, match_right = match[:b], match[b:]
         features_left = [f0[:b]] + [f[:b] for f in feats[1:]]
@@ -217,6 +226,10 @@ def _validate(c: dict[str, Any]) -> None:
         raise ConfigError(f"hidden_dims must be 3 equal positive widths, got {c['hidden_dims']}")
     if len(c["context_widths"]) != 4 or min(c["context_widths"]) < 8:
         raise ConfigError(f"context_widths must be 4 widths >= 8, got {c['context_widths']}")
+    fw = c["feature_width"]
+    if isinstance(fw, bool) or not isinstance(fw, (int, float)) or not 0.25 <= fw <= 2:
+        raise ConfigError(f"feature_width must be a number in [0.25, 2] (1 = the authors' MobileNetV2), got {fw!r}")
+    c["feature_width"] = float(fw)
     for key, lo in (("corr_levels", 1), ("corr_radius", 0), ("train_iters", 1), ("eval_iters", 1)):
         if c[key] < lo:
             raise ConfigError(f"{key} must be >= {lo}, got {c[key]}")
@@ -224,7 +237,7 @@ def _validate(c: dict[str, Any]) -> None:
 
 # ---------------------------------------------------------------------- registered presets
 _TINY = dict(max_disp=96, hidden_dims=(48, 48, 48), context_widths=(24, 32, 48, 64), n_gru_layers=2,
-             train_iters=8, eval_iters=12)
+             train_iters=8, eval_iters=12, feature_width=0.5, full_context=False)
 PRESETS: dict[str, dict[str, Any]] = {
     "igev_stereo": {},
     "selective_igev": dict(selective=True),
@@ -234,8 +247,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 _DOCS = {
     "igev_stereo": "IGEV-Stereo, authors' defaults (sceneflow/kitti releases), max_disp 192",
     "selective_igev": "Selective-IGEV, authors' defaults (sceneflow/middlebury/eth3d releases), max_disp 192",
-    "igev_stereo_tiny": "slim IGEV-Stereo for the CPU demo (max_disp 96, 2 GRUs of width 48)",
-    "selective_igev_tiny": "slim Selective-IGEV for the CPU demo (max_disp 96, 2 SRUs of width 48)",
+    "igev_stereo_tiny": "slim IGEV-Stereo for the CPU demo (max_disp 96, 2 GRUs of width 48, MobileNetV2 x0.5)",
+    "selective_igev_tiny": "slim Selective-IGEV for the CPU demo (max_disp 96, 2 SRUs of width 48, MobileNetV2 x0.5)",
 }
 
 

@@ -56,6 +56,24 @@ def create_model(name: str, **overrides: Any):
     return model
 
 
+def create_stored_model(name: str, config: dict[str, Any]):
+    """Rebuild a model from a stored ``(name, config)``, as written by ``save_checkpoint``.
+
+    Options the stored config lacks were added after it was written; they take the model class's
+    constructor default, which by this project's rule keeps the old behaviour, and not the
+    preset's current value (a preset may have moved on, e.g. the tiny IGEV presets' narrower
+    ``feature_width``), so old checkpoints keep loading into the architecture they were trained as.
+    """
+    builder = _lookup(name)
+    cls = getattr(builder, "model_class", None)
+    if cls is not None:
+        params = inspect.signature(cls.__init__).parameters
+        missing = {k: p.default for k, p in params.items()
+                   if k != "self" and k not in config and p.default is not inspect.Parameter.empty}
+        config = {**missing, **config}
+    return create_model(name, **config)
+
+
 def check_overrides(cls: type, overrides: dict[str, Any]) -> None:
     """Raise :class:`ConfigError` if ``overrides`` holds a key that ``cls.__init__`` does not take."""
     params = inspect.signature(cls.__init__).parameters
@@ -75,5 +93,6 @@ def preset_builder(cls: type, preset: dict[str, Any], doc: str = "") -> Callable
         check_overrides(cls, overrides)
         return cls(**{**preset, **overrides})
 
+    build.model_class = cls
     build.__doc__ = doc or f"{cls.__name__} preset"
     return build
