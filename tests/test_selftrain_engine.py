@@ -173,3 +173,44 @@ def test_selftrain_bf16_autocast_runs_the_student_in_bf16():
     assert l16 != l32 and abs(l16 - l32) < 0.1 * l32
     assert lab16.dtype == torch.float32 and torch.equal(lab16, lab32)
     assert all(p.dtype == torch.float32 for p in student.parameters())
+
+
+def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_ckpt, monkeypatch):
+    """anchor=sgbm: the labeller's target is SGBM's left-right-checked disparity of the full image
+    wherever it exists (weight anchor_weight) and the teacher's label and weight elsewhere; SGBM
+    runs once per image, whatever the teacher's version; bad settings are refused."""
+    pytest.importorskip("cv2")
+    from cststereo import baselines
+    from cststereo.engine.selftrain import PseudoLabeller
+
+    ds = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [64, 128], "seed": 3}).build(labels=False)
+    s = ds[0]
+    student = load_checkpoint(init_ckpt)
+    teacher = EMATeacher(student, every=2)
+    cfg = FilterConfig(iters=3)
+    plain = PseudoLabeller(teacher, cfg, torch.device("cpu"))(("u", 0, 0), s.left, s.right)
+    lab = PseudoLabeller(teacher, cfg, torch.device("cpu"), anchor="sgbm", anchor_weight=0.7)
+    maps = lab(("u", 0, 0), s.left, s.right)
+    top = float(torch.quantile(plain["disp"].flatten(), 0.99))
+    sg = torch.from_numpy(baselines.sgbm_views(s.left, s.right, max(16.0, 1.25 * top), fill=False))[None]
+    ok = torch.isfinite(sg)
+    assert 0.3 < float(ok.float().mean()) < 1.0  # SGBM leaves holes; the test needs both kinds of pixel
+    assert torch.equal(maps["disp"][ok], sg[ok]) and torch.equal(maps["disp"][~ok], plain["disp"][~ok])
+    assert torch.all(maps["weight"][ok] == 0.7) and torch.equal(maps["weight"][~ok], plain["weight"][~ok])
+    assert torch.equal(maps["anchored"], ok.float()) and torch.equal(maps["w_soft"], plain["w_soft"])
+    calls = []
+    real = baselines.sgbm_views
+    monkeypatch.setattr(baselines, "sgbm_views", lambda *a, **k: calls.append(1) or real(*a, **k))
+    teacher.version += 1  # a new teacher: new pseudo-labels, the same anchors
+    again = lab(("u", 0, 0), s.left, s.right)
+    assert calls == [] and torch.equal(again["disp"][ok], sg[ok])
+    with pytest.raises(Exception, match="teacher_input=full"):
+        _cfg(init_ckpt, anchor="sgbm", teacher_input="crop")
+    with pytest.raises(Exception, match="anchor_weight must be > 0"):
+        _cfg(init_ckpt, anchor="sgbm", anchor_weight=0.0)
+    # a training step logs the share of anchored pixels
+    pool = StepBatches([ds], [1.0], batch_size=2, transform=None, seed=1, total_steps=2)
+    fn = SelfTrainStep(student, teacher, pool, None, _cfg(init_ckpt, anchor="sgbm", crop=[48, 96]),
+                       torch.device("cpu"))
+    loss, logs = fn(0)
+    assert torch.isfinite(loss) and 0.0 < logs["anchor_frac"] < 1.0

@@ -91,8 +91,13 @@ def sgbm_sample(sample, max_disp: float | None = None) -> np.ndarray:
         gt = sample.disp[0].numpy()
         ok = np.isfinite(gt) & (sample.valid[0].numpy() if sample.valid is not None else True)
         max_disp = float(gt[ok].max())
-    to_u8 = lambda t: t.permute(1, 2, 0).numpy().round().clip(0, 255).astype(np.uint8)  # noqa: E731
-    return sgbm_disparity(to_u8(sample.left), to_u8(sample.right), max_disp)
+    return sgbm_views(sample.left, sample.right, max_disp)
+
+
+def sgbm_views(left, right, max_disp: float, *, fill: bool = True) -> np.ndarray:
+    """:func:`sgbm_disparity` of two 3,H,W float tensors with values 0..255 (the project's views)."""
+    to_u8 = lambda t: t.detach().cpu().permute(1, 2, 0).numpy().round().clip(0, 255).astype(np.uint8)  # noqa: E731
+    return sgbm_disparity(to_u8(left), to_u8(right), max_disp, fill=fill)
 
 
 def evaluate_sgbm(dataset) -> dict:

@@ -68,6 +68,12 @@ class SelfTrainConfig(OptimConfig):
     # models with an initial disparity (IGEV-Stereo / Selective-IGEV): weight of the same weighted
     # pseudo-label loss (smooth L1) on it, as the supervised recipe's init loss; 0 leaves it out
     init_loss_weight: float = 1.0
+    # classical anchors (an option of this project, not the paper's): "sgbm" replaces the teacher's
+    # pseudo-label, wherever OpenCV SGBM's left-right-checked disparity of the full unlabelled
+    # image exists, by that disparity with weight anchor_weight (teacher and w_soft elsewhere);
+    # SGBM runs once per image, its range from the first teacher's prediction (labels never read)
+    anchor: Literal["none", "sgbm"] = "none"
+    anchor_weight: float = 1.0
     seed: int = 0
     save_every: int = 500
     log_every: int = 10
@@ -87,6 +93,12 @@ class SelfTrainConfig(OptimConfig):
             raise ConfigError(f"select_images must be >= 1, got {self.select_images}")
         if self.select_every < 0:
             raise ConfigError(f"select_every must be >= 0, got {self.select_every}")
+        if self.anchor != "none":
+            if self.teacher_input != "full":
+                raise ConfigError(f"anchor={self.anchor} needs teacher_input=full (the anchors are computed on "
+                                  "the full images)")
+            if not self.anchor_weight > 0:
+                raise ConfigError(f"anchor_weight must be > 0, got {self.anchor_weight}")
 
     @property
     def select_interval(self) -> int:
@@ -97,12 +109,15 @@ class SelfTrainConfig(OptimConfig):
 class PseudoLabeller:
     """Teacher pseudo-labels per full image, cached by (dataset, index, teacher version)."""
 
-    def __init__(self, teacher: EMATeacher, cfg: FilterConfig, device: torch.device, cache: bool = True):
+    def __init__(self, teacher: EMATeacher, cfg: FilterConfig, device: torch.device, cache: bool = True,
+                 anchor: str = "none", anchor_weight: float = 1.0):
         self.teacher = teacher
         self.cfg = cfg
         self.device = device
         self.cache_enabled = cache
+        self.anchor, self.anchor_weight = anchor, float(anchor_weight)
         self._cache: dict[tuple, dict[str, torch.Tensor]] = {}
+        self._anchors: dict[tuple, torch.Tensor] = {}  # per image, whatever the teacher's version
         self._version = teacher.version
         self.hits = self.misses = 0
 
@@ -114,13 +129,32 @@ class PseudoLabeller:
         full_key = (*key, self._version)
         if self.cache_enabled and full_key in self._cache:
             self.hits += 1
-            return self._cache[full_key]
-        self.misses += 1
-        out = teacher_pass(self.teacher.module, left[None].to(self.device), right[None].to(self.device), self.cfg)
-        maps = {k: getattr(out, k)[0].detach() for k in MAPS if getattr(out, k, None) is not None}
-        if self.cache_enabled:
-            self._cache[full_key] = maps
-        return maps
+            maps = self._cache[full_key]
+        else:
+            self.misses += 1
+            out = teacher_pass(self.teacher.module, left[None].to(self.device), right[None].to(self.device), self.cfg)
+            maps = {k: getattr(out, k)[0].detach() for k in MAPS if getattr(out, k, None) is not None}
+            if self.cache_enabled:
+                self._cache[full_key] = maps
+        if self.anchor == "none":
+            return maps
+        if key not in self._anchors:
+            self._anchors[key] = sgbm_anchor(left, right, maps["disp"]).to(maps["disp"].device)
+        anchor = self._anchors[key]
+        ok = torch.isfinite(anchor)
+        return {**maps, "disp": torch.where(ok, anchor, maps["disp"]), "anchored": ok.float(),
+                "weight": torch.where(ok, torch.full_like(maps["weight"], self.anchor_weight), maps["weight"])}
+
+
+def sgbm_anchor(left: torch.Tensor, right: torch.Tensor, teacher_disp: torch.Tensor) -> torch.Tensor:
+    """OpenCV SGBM's left-right-checked disparity of one unlabelled pair, 1,H,W (NaN where SGBM
+    has none). Its search range is 1.25x the 99th percentile of the teacher's disparity (no label
+    read); ``sgbm_disparity`` adds its own 10 % margin."""
+    from cststereo.baselines import sgbm_views
+
+    top = float(torch.quantile(teacher_disp.detach().float().flatten().cpu(), 0.99))
+    disp = sgbm_views(left, right, max(16.0, 1.25 * top), fill=False)
+    return torch.from_numpy(disp)[None]
 
 
 _warned_small: set[str] = set()
@@ -170,7 +204,8 @@ class SelfTrainStep:
                  dist: Dist = SINGLE):
         self.student, self.teacher, self.cfg, self.device = student, teacher, cfg, device
         self.unlabelled, self.labelled = unlabelled, labelled
-        self.labeller = PseudoLabeller(teacher, cfg.filters, device, cache=cfg.cache)
+        self.labeller = PseudoLabeller(teacher, cfg.filters, device, cache=cfg.cache, anchor=cfg.anchor,
+                                       anchor_weight=cfg.anchor_weight)
         self.iters = cfg.train_iters or unwrap(student).train_iters
         self.dist = dist
 
@@ -235,6 +270,8 @@ class SelfTrainStep:
         for key in ("w_rc", "w_ic", "w_soft"):
             if all(key in m for m in maps):
                 logs[f"mean_{key}"] = float(torch.stack([m[key] for m in maps]).mean())
+        if all("anchored" in m for m in maps):
+            logs["anchor_frac"] = float(torch.stack([m["anchored"] for m in maps]).mean())
         if all("w_soft" in m for m in maps):
             logs["frac_w_soft_gt_0.5"] = float((torch.stack([m["w_soft"] for m in maps]) > 0.5).float().mean())
         cap = _cap_exceed_frac(self.teacher.module, target, self.cfg.filters.scales)
@@ -279,6 +316,12 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     from cststereo.engine.supervised import validate
     from cststereo.models import load_checkpoint, save_checkpoint
 
+    if cfg.anchor == "sgbm":
+        from cststereo.baselines import have_opencv
+
+        if not have_opencv():
+            raise ConfigError("anchor=sgbm needs OpenCV: pip install opencv-python-headless "
+                              "(or pip install 'cststereo[sgbm]')")
     torch.manual_seed(cfg.seed)
     student = load_checkpoint(cfg.init, model=cfg.model, device=str(device))
     n_lab = cfg.labelled_per_batch
