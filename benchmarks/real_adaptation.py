@@ -13,6 +13,13 @@ Rows (each self-training row: ``--seeds`` seeds, mean and spread):
   ST, hard filter       w_soft > 0.5
   CST (soft)            w_soft = w_rc * w_ic
   CST transductive      CST on the unlabelled ``test`` images themselves, evaluated on them
+  CST + SGBM anchors    (row "anchored", not run by default) CST whose pseudo-labels are OpenCV
+                        SGBM's left-right-checked disparities wherever SGBM has one (anchor=sgbm,
+                        an option of this project, not the paper's); "anchored_transductive" the
+                        same on the unlabelled ``test`` images
+  oracle                (row "oracle", not run by default) the same student recipe trained on the
+                        ``train`` split's ground truth instead of pseudo-labels: an upper bound for
+                        any pseudo-labelling of those images (reads the train labels, never test's)
 The student of each run is the one chosen by the label-free criterion
 (``select=unsupervised``, computed on the run's own unlabelled images); the last student is
 reported too. Every run also logs the half-size EPE of the ``test`` split at each selection check
@@ -29,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import statistics
 import sys
 import time
@@ -40,8 +48,10 @@ import torch
 from _common import git_commit
 
 SIZES = (("stored", 1.0), ("half", 0.5))
-MODES = (("ST, no filter", {"filters.mode": "none"}), ("ST, hard filter", {"filters.mode": "hard"}),
-         ("CST (soft)", {}))
+MODES = (("none", "ST, no filter", {"filters.mode": "none"}), ("hard", "ST, hard filter", {"filters.mode": "hard"}),
+         ("soft", "CST (soft)", {}), ("anchored", "CST + SGBM anchors (anchor=sgbm)", {"anchor": "sgbm"}))
+ORACLE = "oracle: the same recipe on the train split's ground truth (labels read)"
+ROWS = [key for key, _, _ in MODES] + ["transductive", "anchored_transductive", "oracle"]
 
 
 # ------------------------------------------------------------------------------------- SGBM
@@ -107,13 +117,16 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
 
     unl = DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": args.train_scale})
     val = DatasetSpec("folder", {"root": args.root, "split": "test", "scale": 0.5})
-    labelled = ()
+    labelled, n_lab, datasets, select = (), args.source_per_batch, (unl,), "unsupervised"
     if args.source_per_batch:
         labelled = (DatasetSpec("synthetic", {"preset": args.source_preset, "n": 100_000,
                                               "size": [128, 256], "seed": 7}),)
+    if overrides.get("oracle"):  # the unlabelled images' own labels, every sample of the batch
+        overrides = {k: v for k, v in overrides.items() if k != "oracle"}
+        labelled, n_lab, datasets, select = (unl,), args.batch_size, (), "last"
     cfg = SelfTrainConfig(
-        init=init, datasets=(unl,), labelled=labelled, labelled_per_batch=args.source_per_batch,
-        val_dataset=val, val_every=args.check_every, select="unsupervised", select_images=args.select_images,
+        init=init, datasets=datasets, labelled=labelled, labelled_per_batch=n_lab,
+        val_dataset=val, val_every=args.check_every, select=select, select_images=args.select_images,
         select_every=args.check_every, batch_size=args.batch_size, crop=tuple(args.crop), steps=args.steps,
         lr=args.lr, ema_every=args.ema_every, ema_decay=args.ema_decay, seed=seed,
         save_every=args.check_every, log_every=10)
@@ -124,6 +137,8 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     checks = [r for r in log if "select_score" in r and "val_student_epe" in r]
     rho = spearman([r["select_score"] for r in checks], [r["val_student_epe"] for r in checks])
+    if not checks:  # select=last (oracle): the test curve alone
+        checks = [{**r, "select_score": float("nan")} for r in log if "val_student_epe" in r]
     best = json.loads((out / "best_student.json").read_text())
     res = {"seconds": seconds, "rho": rho, "selected_step": best["step"],
            "checks": [(r["step"], r["select_score"], r["val_student_epe"]) for r in checks]}
@@ -184,7 +199,7 @@ def write_report(path: Path, result: dict) -> None:
               "of the `test` split across the checkpoints of each run (one value per seed; "
               "positive = the score ranks checkpoints like the EPE does):", ""]
     for row in rows:
-        if row.get("rho"):
+        if any(r == r for r in row.get("rho", [])):  # not for select=last rows (all NaN)
             lines.append(f"- {row['name']}: " + ", ".join(f"{r:.2f}" for r in row["rho"]) +
                          f" (selected steps: {', '.join(str(s) for s in row['selected_steps'])})")
     conf = result.get("confidence")
@@ -233,7 +248,8 @@ def main() -> None:
                     help="labelled synthetic source pairs mixed into each batch (against forgetting)")
     ap.add_argument("--source-preset", default="source_wide")
     ap.add_argument("--rows", default="none,hard,soft,transductive",
-                    help="comma list of self-training rows to run: none, hard, soft, transductive")
+                    help="comma list of self-training rows to run: none, hard, soft, transductive (default: these "
+                         "four), anchored, anchored_transductive, oracle")
     ap.add_argument("--no-confidence", dest="confidence", action="store_false",
                     help="skip the per-scene ranking quality of the weight maps (all scenes, both sizes)")
     ap.add_argument("--threads", type=int, default=2)
@@ -241,6 +257,9 @@ def main() -> None:
     ap.add_argument("--out", default="docs/real_adaptation.md")
     ap.add_argument("--json", default="docs/real_adaptation.json")
     args = ap.parse_args()
+    unknown = [r.strip() for r in args.rows.split(",") if r.strip() and r.strip() not in ROWS]
+    if unknown:
+        ap.error(f"unknown row(s) {', '.join(unknown)}; choose from {', '.join(ROWS)}")
     torch.set_num_threads(args.threads)
     from cststereo.errors import ConfigError
     from cststereo.models import load_checkpoint
@@ -269,14 +288,19 @@ def main() -> None:
             confidence[name] = confidence_per_scene(model, args.root, sc)
             print("confidence", name, "done", flush=True)
     wanted = [r.strip() for r in args.rows.split(",") if r.strip()]
-    plan = [(name, ov, "train") for (name, ov), key in zip(MODES, ("none", "hard", "soft")) if key in wanted]
+    plan = [(name, ov, "train") for key, name, ov in MODES if key in wanted]
     if "transductive" in wanted:
         plan.append(("CST transductive (self-trained on the unlabelled test images)", {}, "test"))
+    if "anchored_transductive" in wanted:
+        plan.append(("CST + SGBM anchors transductive (self-trained on the unlabelled test images)",
+                     {"anchor": "sgbm"}, "test"))
+    if "oracle" in wanted:
+        plan.append((ORACLE, {"oracle": True}, "train"))
     for name, overrides, split in plan:
         row = {"name": name, "values": {}, "rho": [], "selected_steps": [], "runs": []}
         last_row = {"name": name + ", last student", "values": {}}
         for seed in range(args.seeds):
-            tag = name.split(" (")[0].replace(",", "").replace(" ", "_").lower()
+            tag = re.sub(r"[^a-z0-9]+", "_", name.split(" (")[0].lower()).strip("_")
             res = run_selftrain(args, args.init, split, seed, overrides, work / f"{tag}_seed{seed}")
             row["runs"].append(res)
             row["rho"].append(res["rho"])
