@@ -26,7 +26,7 @@ def test_shipped_checkpoint_is_self_describing_and_small():
 
 
 @pytest.mark.parametrize("name,model_name,max_mb", [(SHIPPED, "raft_stereo_tiny", 6),
-                                                     ("selective_igev_tiny-synth", "selective_igev_tiny", 10)])
+                                                     ("selective_igev_tiny-synth", "selective_igev_tiny", 6)])
 def test_every_shipped_model_is_positive_self_describing_and_beats_random_weights(name, model_name, max_mb):
     """Each shipped checkpoint: small, loadable by name, its metadata says how it was made, and on
     held-out synthetic source pairs it is far better than the same network untrained."""
