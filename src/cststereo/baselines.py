@@ -20,6 +20,16 @@ def have_opencv() -> bool:
     return True
 
 
+def require_opencv(what: str = "SGBM"):
+    """The ``cv2`` module, or a ConfigError that says how to install it."""
+    try:
+        import cv2
+    except ImportError:
+        raise ConfigError(f"{what} needs OpenCV: pip install opencv-python-headless "
+                          "(or pip install 'cststereo[sgbm]')") from None
+    return cv2
+
+
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float, *, block: int = 5,
                    fill: bool = True) -> np.ndarray:
     """SGBM (3-way) disparity of the left view, H,W float32 px, positive.
@@ -29,11 +39,7 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float, *, bloc
     (range 2), left-right check 1 px. With ``fill`` the pixels SGBM leaves invalid get the
     background value of their row (:func:`fill_holes`), so every pixel has a disparity.
     """
-    try:
-        import cv2
-    except ImportError:
-        raise ConfigError("SGBM needs OpenCV: pip install opencv-python-headless "
-                          "(or pip install 'cststereo[sgbm]')") from None
+    cv2 = require_opencv()
     left, right = np.asarray(left), np.asarray(right)
     if left.shape != right.shape or left.ndim != 3 or left.shape[2] != 3:
         raise InputError(f"SGBM needs two H,W,3 images of one size, got {left.shape} and {right.shape}")

@@ -239,6 +239,8 @@ class MultiBasicEncoder(_Trunk):
         self._build_trunk(widths, norm, downsample)
         self.head_names = tuple(head_names)
         self.levels = int(levels)
+        # two guarded groups on purpose: the layers, then the heads, in the order every earlier
+        # version registered them, so a seeded random initialisation of levels=3 is unchanged
         if self.levels >= 2:
             self.layer4 = _stage(w3, w4, norm=norm, stride=2)
         if self.levels >= 3:
