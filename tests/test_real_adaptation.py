@@ -110,6 +110,42 @@ def test_error_map_by_hand():
     assert float(selection.pair_error_map(img, right, d, ok_r, cfg)[..., 5:-5].max()) < 1e-4
 
 
+def test_anchor_disagreement_by_hand():
+    """Share of anchored pixels off by more than lrc_abs + lrc_rel * anchor; NaN pixels of the
+    anchor do not count; the score mixes it with the photometric term by anchor_share."""
+    from types import SimpleNamespace
+
+    cfg = selection.SelectionConfig(lrc_abs=1.0, lrc_rel=0.02)
+    anchor = torch.full((1, 4, 10), 50.0)
+    anchor[..., :2] = float("nan")  # 8 of 40 pixels have no anchor
+    disp = torch.full((1, 1, 4, 10), 50.0)
+    assert selection.anchor_disagreement(disp, anchor, cfg) == 0.0
+    disp[..., 2:4] += 1.9  # within 1 + 0.02 * 50 = 2 px
+    disp[..., 4:6] += 2.5  # 8 anchored pixels beyond it
+    disp[..., 0:2] += 100.0  # not anchored: ignored
+    assert selection.anchor_disagreement(disp, anchor, cfg) == pytest.approx(8 / 32)
+    assert selection.anchor_disagreement(disp, torch.full((1, 4, 10), float("nan")), cfg) != \
+        selection.anchor_disagreement(disp, torch.full((1, 4, 10), float("nan")), cfg)  # NaN
+    with pytest.raises(Exception, match="anchor_share"):
+        selection.SelectionConfig(anchor_share=1.5)
+
+    class Shift(torch.nn.Module):  # predicts the true disparity 3 px of a synthetic pair
+        eval_iters = 1
+
+        def forward(self, left, right, iters=None, **kw):
+            return SimpleNamespace(disp=torch.full_like(left[:, :1], 3.0), disp_iters=[], aux={})
+
+    left, right, _, _ = _synth_pair()
+    ds = [SimpleNamespace(left=left[0], right=right[0], name="a")]
+    plain = selection.unsupervised_score(Shift(), ds)
+    assert "anchor" not in plain and plain["photo"]["a"] == plain["score"]
+    far = torch.full((1,) + left.shape[-2:], 9.0)
+    mixed = selection.unsupervised_score(Shift(), ds, anchors={"a": far},
+                                         cfg=selection.SelectionConfig(anchor_share=0.25))
+    assert mixed["anchor"]["a"] == 1.0 and mixed["photo"]["a"] == pytest.approx(plain["score"])
+    assert mixed["score"] == pytest.approx(0.75 * plain["score"] + 0.25)
+
+
 def test_spread_indices():
     assert selection.spread_indices(10, 3) == [0, 4, 9] or selection.spread_indices(10, 3) == [0, 5, 9]
     assert selection.spread_indices(3, 8) == [0, 1, 2]
@@ -132,23 +168,36 @@ def _poisoned_copy(src: Path, dst: Path, stems: list[str], poison: bool) -> Path
 
 
 @needs_real
-def test_selection_reads_no_label(init_ckpt, tmp_path):
-    """Poisoned label files give the same selection scores and the same chosen student."""
+@pytest.mark.parametrize("anchor", ["none", "sgbm"])
+def test_selection_reads_no_label(init_ckpt, tmp_path, anchor):
+    """Poisoned label files give the same selection scores and the same chosen student (with
+    SGBM anchors too: in the pseudo-labels, with the teacher on the crops, and in the score)."""
+    if anchor == "sgbm":
+        pytest.importorskip("cv2")
     stems = json.loads((REAL / "splits.json").read_text())["train"][:2]
     runs = {}
+    extra = {"anchor": "sgbm", "teacher_input": "crop"} if anchor == "sgbm" else {}
+    crop = (48, 96) if anchor == "sgbm" else (32, 64)  # the crop teacher's 0.75x pass needs >= 32 px
     for poison in (False, True):
         root = _poisoned_copy(REAL, tmp_path / f"data_{poison}", stems, poison)
         if poison:
             with pytest.raises(Exception):
                 build_dataset("folder", root=str(root))[0]  # the labels really are unreadable
         spec = DatasetSpec("folder", {"root": str(root), "split": "train", "scale": 0.25})
-        cfg = SelfTrainConfig(init=init_ckpt, datasets=(spec,), batch_size=1, crop=(32, 64), steps=4,
+        cfg = SelfTrainConfig(init=init_ckpt, datasets=(spec,), batch_size=1, crop=crop, steps=4,
                               train_iters=2, filters=FilterConfig(iters=3), ema_every=2, save_every=2,
-                              select="unsupervised", select_images=2, select_every=2, log_every=1, seed=1)
+                              select="unsupervised", select_images=2, select_every=2, log_every=1, seed=1,
+                              **extra)
         selftrain(cfg, tmp_path / f"run_{poison}", progress=False, tensorboard=False)
         log = [json.loads(x) for x in open(tmp_path / f"run_{poison}" / "log.jsonl")]
         runs[poison] = ([(r["step"], r["select_score"]) for r in log if "select_score" in r],
                         json.loads((tmp_path / f"run_{poison}" / "best_student.json").read_text()))
+        if anchor == "sgbm":  # the score's two terms are logged, and mixed half and half
+            checks = [r for r in log if "select_score" in r]
+            assert all(0 < r["select_anchor"] < 1 for r in checks)
+            assert all(r["select_score"] == pytest.approx(0.5 * r["select_photo"] + 0.5 * r["select_anchor"],
+                                                          rel=1e-6) for r in checks)
+            assert all("anchor_frac" in r for r in log if "loss" in r)
     assert runs[False] == runs[True]
     scores = [s for _, s in runs[False][0]]
     assert [st for st, _ in runs[False][0]] == [0, 2, 4]

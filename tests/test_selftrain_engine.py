@@ -204,8 +204,6 @@ def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_
     teacher.version += 1  # a new teacher: new pseudo-labels, the same anchors
     again = lab(("u", 0, 0), s.left, s.right)
     assert calls == [] and torch.equal(again["disp"][ok], sg[ok])
-    with pytest.raises(Exception, match="teacher_input=full"):
-        _cfg(init_ckpt, anchor="sgbm", teacher_input="crop")
     with pytest.raises(Exception, match="anchor_weight must be > 0"):
         _cfg(init_ckpt, anchor="sgbm", anchor_weight=0.0)
     # a training step logs the share of anchored pixels
@@ -214,3 +212,50 @@ def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_
                        torch.device("cpu"))
     loss, logs = fn(0)
     assert torch.isfinite(loss) and 0.0 < logs["anchor_frac"] < 1.0
+
+
+def test_sgbm_anchors_with_the_teacher_on_the_crops(init_ckpt, monkeypatch):
+    """teacher_input=crop + anchor=sgbm: the loss's target is the full image's SGBM anchor cut at
+    the step's crop box where SGBM has a value (weight anchor_weight), the crop teacher's
+    pseudo-label and weight elsewhere; the anchor's range comes from one full-image teacher pass."""
+    pytest.importorskip("cv2")
+    import cststereo.losses as losses
+    from cststereo.engine.batches import step_generator
+    from cststereo.engine.selftrain import _crop_box
+    from cststereo.selftrain.teacher import teacher_pass
+
+    ds = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [64, 128], "seed": 3}).build(labels=False)
+    student = load_checkpoint(init_ckpt)
+    teacher = EMATeacher(student, every=2)
+    cfg = _cfg(init_ckpt, anchor="sgbm", anchor_weight=0.6, teacher_input="crop", crop=[48, 96],
+               strong_augment=False)
+    pool = StepBatches([ds], [1.0], batch_size=2, transform=None, seed=1, total_steps=2)
+    seen = {}
+    real_loss = losses.selftrain_loss
+    monkeypatch.setattr(losses, "selftrain_loss",
+                        lambda d, t, w, **k: seen.update(target=t.clone(), weight=w.clone()) or real_loss(d, t, w, **k))
+    fn = SelfTrainStep(student, teacher, pool, None, cfg, torch.device("cpu"))
+    loss, logs = fn(0)
+    assert torch.isfinite(loss)
+    for b, (d, i) in enumerate(pool.indices(0)):
+        s = ds[i]
+        y, x = _crop_box(64, 128, (48, 96), step_generator(cfg.seed, 0, salt=b + 1), "")
+        cut = lambda t: t[..., y:y + 48, x:x + 96]  # noqa: E731
+        with torch.no_grad():
+            full = student(s.left[None], s.right[None], iters=cfg.filters.iters).disp[0]
+        top = float(torch.quantile(full.flatten(), 0.99))
+        sg = cut(torch.from_numpy(baselines_views(s, max(16.0, 1.25 * top)))[None])
+        crop_out = teacher_pass(teacher.module, cut(s.left)[None], cut(s.right)[None], cfg.filters)
+        ok = torch.isfinite(sg)
+        assert 0.2 < float(ok.float().mean()) < 1.0
+        assert torch.equal(seen["target"][b][ok], sg[ok])
+        assert torch.allclose(seen["target"][b][~ok], crop_out.disp[0][~ok], atol=1e-5)
+        assert torch.all(seen["weight"][b][ok] == 0.6)
+        assert torch.allclose(seen["weight"][b][~ok], crop_out.weight[0][~ok], atol=1e-6)
+    assert 0.0 < logs["anchor_frac"] < 1.0
+
+
+def baselines_views(sample, max_disp):
+    from cststereo import baselines
+
+    return baselines.sgbm_views(sample.left, sample.right, max_disp, fill=False)

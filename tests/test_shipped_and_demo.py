@@ -1,4 +1,5 @@
 """The shipped pretrained model and the main job (`cststereo demo --quick`)."""
+import importlib.util
 import json
 
 import numpy as np
@@ -148,8 +149,14 @@ def test_demo_on_user_pairs_with_and_without_gt(tmp_path):
     gt, valid = io.read_disparity(tmp_path / "mine" / "disp" / "000001.pfm")
     pred = io.read_pfm(tmp_path / "with_gt" / "predictions" / "user_pairs" / "000001_before.pfm")
     assert pred.shape == gt.shape
-    assert main(["demo", "--out", str(tmp_path / "no_gt"), *common]) == 0
+    anchor = ["--anchor", "sgbm"] if importlib.util.find_spec("cv2") else []  # SGBM anchors, crop teacher
+    assert main(["demo", "--out", str(tmp_path / "no_gt"), *common, *anchor]) == 0
     res = json.loads((tmp_path / "no_gt" / "metrics.json").read_text())
     assert set(res["before"]) == {"real_test"}
+    if anchor:
+        assert res["anchor"] == "sgbm" and "SGBM" in res["selection"]
+        log = [json.loads(x) for x in open(tmp_path / "no_gt" / "selftrain" / "log.jsonl")]
+        assert all(0 < r["anchor_frac"] < 1 for r in log if "loss" in r)
+        assert all("select_anchor" in r for r in log if "select_score" in r)
     assert (tmp_path / "no_gt" / "predictions" / "user_pairs" / "000000_after.pfm").exists()
     assert (tmp_path / "no_gt" / "report.html").exists()

@@ -39,6 +39,11 @@ def add_arguments(p) -> None:
                      "the self-training, and the report's maps are at that size (default 0.5 for Motorcycle, "
                      "1 for your pairs)")
     p.add_argument("--steps", type=int, default=None, help="self-training steps (default 240, --quick 12)")
+    p.add_argument("--anchor", choices=("none", "sgbm"), default=None,
+                   help="sgbm: OpenCV SGBM's left-right-checked disparities of the unlabelled images replace "
+                        "the teacher's pseudo-labels where SGBM has one, and count in the label-free choice "
+                        "of the student (an option of this project, not the paper's; needs "
+                        "opencv-python-headless; default none)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a DemoConfig value")
     p.add_argument("--seed", type=int, default=0)
     add_runtime_args(p)
@@ -66,6 +71,8 @@ def run(args) -> int:
             over["gt"] = gts
     elif args.scale is not None:
         over["real_scale"] = args.scale
+    if args.anchor is not None:
+        over["anchor"] = args.anchor
     if args.steps is not None:
         over["steps"] = args.steps
         over.setdefault("check_every", max(1, args.steps // 6))

@@ -16,7 +16,8 @@ Every ablation of the paper is a config value (use --set):
   cheaper teacher (options that change the labels, docs/method.md): filters.iters=8
   (fewer teacher iterations), filters.ipcf_res=low (IPCF from the low-resolution iterations)
   not in the paper: anchor=sgbm (OpenCV SGBM's checked disparities replace the pseudo-labels
-  where SGBM has one, weight anchor_weight; needs opencv-python-headless)
+  where SGBM has one, weight anchor_weight, with either teacher_input; the label-free selection
+  also counts disagreement with them unless select_anchors=false; needs opencv-python-headless)
 
 The run ends by naming the checkpoint to use next and why. An --out that already holds a run
 is refused unless --resume (continue it; alone it reads the saved config, --set steps=N

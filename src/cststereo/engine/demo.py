@@ -52,6 +52,9 @@ class DemoConfig:
     # "auto": full-image teacher with its cache on the bundled half-size scenes, the teacher on the
     # crops for the user's pairs (a step then costs the same whatever the number and size of images)
     teacher_input: Literal["auto", "full", "crop"] = "auto"
+    # "sgbm": OpenCV SGBM's left-right-checked disparities of the unlabelled images replace the
+    # pseudo-labels where they exist and join the label-free selection (SelfTrainConfig.anchor)
+    anchor: Literal["none", "sgbm"] = "none"
     sgbm: bool = True  # compare with OpenCV SGBM when opencv-python-headless is installed
     seed: int = 0
     device: str = "cpu"
@@ -168,8 +171,8 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
         init=str(resolve_checkpoint(cfg.checkpoint)), datasets=tuple(unl_specs), select="unsupervised",
         select_images=cfg.select_images, select_every=cfg.check_every, batch_size=cfg.batch_size,
         crop=cfg.crop, steps=cfg.steps, lr=cfg.lr, filters=filt, ema_every=cfg.ema_every,
-        ema_decay=cfg.ema_decay, teacher_input=teacher_input, seed=cfg.seed, save_every=cfg.check_every,
-        log_every=5, device=cfg.device)
+        ema_decay=cfg.ema_decay, teacher_input=teacher_input, anchor=cfg.anchor, seed=cfg.seed,
+        save_every=cfg.check_every, log_every=5, device=cfg.device)
     run_dir = out / "selftrain"
     paths = selftrain(st_cfg, run_dir, progress=progress, tensorboard=False)
     best = json.loads((run_dir / "best_student.json").read_text())
@@ -190,9 +193,12 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
         "selected_is_start": unchanged, "keep": keep, "teacher_input": teacher_input,
         "seconds": time.time() - t_start, "resolution": _resolution(evals, cfg),
         "selection": ("student checkpoint with the lowest label-free score (photometric error of the "
-                      "right view warped by the prediction + left-right consistency, "
-                      f"{cfg.select_images} unlabelled images, every {cfg.check_every} steps, step 0 "
+                      "right view warped by the prediction + left-right consistency"
+                      + (", half and half with the share of SGBM-anchored pixels it disagrees with"
+                         if cfg.anchor == "sgbm" else "")
+                      + f", {cfg.select_images} unlabelled images, every {cfg.check_every} steps, step 0 "
                       "included); no ground truth used to train or to choose"),
+        "anchor": cfg.anchor,
         "config": to_dict(cfg), "checkpoint": cfg.checkpoint,
     }
     write_json(out / "metrics.json", result)

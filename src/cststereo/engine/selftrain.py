@@ -74,6 +74,9 @@ class SelfTrainConfig(OptimConfig):
     # SGBM runs once per image, its range from the first teacher's prediction (labels never read)
     anchor: Literal["none", "sgbm"] = "none"
     anchor_weight: float = 1.0
+    # with anchors, select=unsupervised also counts the share of the anchored pixels of its images
+    # where the student disagrees with the anchor (selection.py; False: the photometric score alone)
+    select_anchors: bool = True
     seed: int = 0
     save_every: int = 500
     log_every: int = 10
@@ -93,12 +96,8 @@ class SelfTrainConfig(OptimConfig):
             raise ConfigError(f"select_images must be >= 1, got {self.select_images}")
         if self.select_every < 0:
             raise ConfigError(f"select_every must be >= 0, got {self.select_every}")
-        if self.anchor != "none":
-            if self.teacher_input != "full":
-                raise ConfigError(f"anchor={self.anchor} needs teacher_input=full (the anchors are computed on "
-                                  "the full images)")
-            if not self.anchor_weight > 0:
-                raise ConfigError(f"anchor_weight must be > 0, got {self.anchor_weight}")
+        if self.anchor != "none" and not self.anchor_weight > 0:
+            raise ConfigError(f"anchor_weight must be > 0, got {self.anchor_weight}")
 
     @property
     def select_interval(self) -> int:
@@ -138,23 +137,51 @@ class PseudoLabeller:
                 self._cache[full_key] = maps
         if self.anchor == "none":
             return maps
+        return with_anchor(maps, self.anchor_for(key, left, right, maps["disp"]), self.anchor_weight)
+
+    def anchor_for(self, key: tuple, left: torch.Tensor, right: torch.Tensor,
+                   teacher_disp: torch.Tensor | None = None) -> torch.Tensor:
+        """The full image's anchor 1,H,W (NaN = none), computed once per image. Its search range
+        comes from ``teacher_disp`` (the teacher's full-image pseudo-label) or, when the teacher
+        only sees crops, from one plain full-image pass of the current teacher."""
         if key not in self._anchors:
-            self._anchors[key] = sgbm_anchor(left, right, maps["disp"]).to(maps["disp"].device)
-        anchor = self._anchors[key]
-        ok = torch.isfinite(anchor)
-        return {**maps, "disp": torch.where(ok, anchor, maps["disp"]), "anchored": ok.float(),
-                "weight": torch.where(ok, torch.full_like(maps["weight"], self.anchor_weight), maps["weight"])}
+            if teacher_disp is None:
+                teacher_disp = full_prediction(self.teacher.module, left, right, self.device, self.cfg.iters)
+            self._anchors[key] = sgbm_anchor(left, right, anchor_range(teacher_disp)).to(self.device)
+        return self._anchors[key]
 
 
-def sgbm_anchor(left: torch.Tensor, right: torch.Tensor, teacher_disp: torch.Tensor) -> torch.Tensor:
-    """OpenCV SGBM's left-right-checked disparity of one unlabelled pair, 1,H,W (NaN where SGBM
-    has none). Its search range is 1.25x the 99th percentile of the teacher's disparity (no label
-    read); ``sgbm_disparity`` adds its own 10 % margin."""
+def with_anchor(maps: dict[str, torch.Tensor], anchor: torch.Tensor, weight: float) -> dict[str, torch.Tensor]:
+    """Teacher maps with the pseudo-label replaced by ``anchor`` where it is finite (weight
+    ``weight`` there); adds ``anchored`` (1 where replaced)."""
+    anchor = anchor.to(maps["disp"].device)
+    ok = torch.isfinite(anchor)
+    return {**maps, "disp": torch.where(ok, anchor, maps["disp"]), "anchored": ok.float(),
+            "weight": torch.where(ok, torch.full_like(maps["weight"], weight), maps["weight"])}
+
+
+def full_prediction(model, left: torch.Tensor, right: torch.Tensor, device, iters: int | None = None) -> torch.Tensor:
+    """``model``'s final disparity 1,H,W of one full pair (3,H,W each), in inference mode."""
+    from cststereo.selftrain.teacher import _run, teacher_mode
+
+    with teacher_mode(model, torch.device(device).type):
+        out = _run(model, left[None].to(device).float(), right[None].to(device).float(), iters, keep=1)
+    return out.disp[0].float()
+
+
+def anchor_range(teacher_disp: torch.Tensor) -> float:
+    """SGBM's search range from a model's prediction (no label read): 1.25x its 99th percentile,
+    at least 16 px (``sgbm_disparity`` adds its own 10 % margin)."""
+    top = float(torch.quantile(teacher_disp.detach().float().flatten().cpu(), 0.99))
+    return max(16.0, 1.25 * top)
+
+
+def sgbm_anchor(left: torch.Tensor, right: torch.Tensor, max_disp: float) -> torch.Tensor:
+    """OpenCV SGBM's left-right-checked disparity of one unlabelled pair (3,H,W views), 1,H,W,
+    NaN where SGBM has none, searched up to ``max_disp`` (see :func:`anchor_range`)."""
     from cststereo.baselines import sgbm_views
 
-    top = float(torch.quantile(teacher_disp.detach().float().flatten().cpu(), 0.99))
-    disp = sgbm_views(left, right, max(16.0, 1.25 * top), fill=False)
-    return torch.from_numpy(disp)[None]
+    return torch.from_numpy(sgbm_views(left, right, max_disp, fill=False))[None]
 
 
 _warned_small: set[str] = set()
@@ -231,6 +258,8 @@ class SelfTrainStep:
         maps = None
         if self.cfg.teacher_input == "full":
             maps = {k: crop(v) for k, v in self.labeller((kind, d, i), sample.left, sample.right).items()}
+        elif kind == "u" and self.cfg.anchor != "none":  # the teacher runs on the crops later
+            maps = {"anchor": crop(self.labeller.anchor_for((kind, d, i), sample.left, sample.right))}
         gt = valid = None
         if kind == "l":
             gt, valid = crop(sample.disp), crop(sample.valid)
@@ -250,7 +279,12 @@ class SelfTrainStep:
         parts = [self._one(*items[b], step_generator(self.cfg.seed, step, salt=b + 1)) for b in share]
         left = torch.stack([p[0] for p in parts]).to(self.device)  # B,3,h,w
         right = torch.stack([p[1] for p in parts]).to(self.device)
-        maps = [p[4] for p in parts] if self.cfg.teacher_input == "full" else self._crop_teacher(left, right)
+        if self.cfg.teacher_input == "full":
+            maps = [p[4] for p in parts]
+        else:
+            maps = self._crop_teacher(left, right)
+            maps = [m if p[4] is None else with_anchor(m, p[4]["anchor"], self.cfg.anchor_weight)
+                    for m, p in zip(maps, parts)]
         target = torch.stack([m["disp"] for m in maps])  # B,1,h,w
         weight = torch.stack([m["weight"] for m in maps])
         for b, (_, _, gt, valid, _) in enumerate(parts):
@@ -270,8 +304,9 @@ class SelfTrainStep:
         for key in ("w_rc", "w_ic", "w_soft"):
             if all(key in m for m in maps):
                 logs[f"mean_{key}"] = float(torch.stack([m[key] for m in maps]).mean())
-        if all("anchored" in m for m in maps):
-            logs["anchor_frac"] = float(torch.stack([m["anchored"] for m in maps]).mean())
+        anchored = [m["anchored"] for m in maps if "anchored" in m]
+        if anchored:  # share of the unlabelled crops' pixels whose label is an anchor
+            logs["anchor_frac"] = float(torch.stack(anchored).mean())
         if all("w_soft" in m for m in maps):
             logs["frac_w_soft_gt_0.5"] = float((torch.stack([m["w_soft"] for m in maps]) > 0.5).float().mean())
         cap = _cap_exceed_frac(self.teacher.module, target, self.cfg.filters.scales)
@@ -316,12 +351,10 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     from cststereo.engine.supervised import validate
     from cststereo.models import load_checkpoint, save_checkpoint
 
-    if cfg.anchor == "sgbm":
-        from cststereo.baselines import have_opencv
+    if cfg.anchor == "sgbm":  # fail before any work, not at the first anchor
+        from cststereo.baselines import require_opencv
 
-        if not have_opencv():
-            raise ConfigError("anchor=sgbm needs OpenCV: pip install opencv-python-headless "
-                              "(or pip install 'cststereo[sgbm]')")
+        require_opencv("anchor=sgbm")
     torch.manual_seed(cfg.seed)
     student = load_checkpoint(cfg.init, model=cfg.model, device=str(device))
     n_lab = cfg.labelled_per_batch
@@ -410,6 +443,9 @@ class _Selector:
         if resume and self.info_path.exists():
             self.best.update(json.loads(self.info_path.read_text()))
         self.images: list[tuple[Any, list[int]]] = []
+        self.use_anchors = cfg.select == "unsupervised" and cfg.anchor != "none" and cfg.select_anchors
+        self.anchor_ranges: dict[str, float] = {}  # image name -> SGBM range (kept for an exact resume)
+        self._anchors: dict[str, torch.Tensor] = {}
         if cfg.select == "unsupervised":
             if unlabelled is None:
                 raise ConfigError("select=unsupervised scores the unlabelled images, but this run has "
@@ -423,22 +459,46 @@ class _Selector:
                 self.images.append((ds, spread_indices(n, k)))
 
     def state_dict(self) -> dict[str, Any]:
-        """The best choice so far (saved with the trainer state for an exact resume)."""
-        return {"best": dict(self.best)}
+        """The best choice so far and the anchors' ranges (saved with the trainer state for an
+        exact resume)."""
+        return {"best": dict(self.best), "anchor_ranges": dict(self.anchor_ranges)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best = dict(state["best"])
+        self.anchor_ranges = dict(state.get("anchor_ranges", {}))
+
+    def _anchors_of(self, model, ds, idx: list[int]) -> dict[str, torch.Tensor]:
+        """SGBM anchors of the selection images, computed once; the range of each comes from the
+        first model scored (the start model; a resumed run reuses the stored ranges)."""
+        for i in idx:
+            sample = ds[i]
+            name = sample.name or str(i)
+            if name not in self._anchors:
+                if name not in self.anchor_ranges:
+                    pred = full_prediction(model, sample.left, sample.right, self.device, self.cfg.val_iters)
+                    self.anchor_ranges[name] = anchor_range(pred)
+                self._anchors[name] = sgbm_anchor(sample.left, sample.right, self.anchor_ranges[name])
+        return self._anchors
 
     def score(self, model, metrics: dict[str, Any]) -> dict[str, Any]:
         """The selection metrics of ``model`` (``select_score``: lower is better)."""
         if self.cfg.select == "unsupervised":
             from cststereo.selftrain.selection import unsupervised_score
 
-            scores = []
+            scores, photo, agree = [], [], []
             for ds, idx in self.images:
-                r = unsupervised_score(model, ds, indices=idx, iters=self.cfg.val_iters, device=self.device)
+                anchors = self._anchors_of(model, ds, idx) if self.use_anchors else None
+                r = unsupervised_score(model, ds, indices=idx, iters=self.cfg.val_iters, device=self.device,
+                                       anchors=anchors)
                 scores += list(r["per_image"].values())
-            return {"select_score": sum(scores) / len(scores)}
+                photo += list(r["photo"].values())
+                agree += [v for v in r.get("anchor", {}).values() if v == v]
+            out = {"select_score": sum(scores) / len(scores)}
+            if self.use_anchors:  # the two terms, for the record
+                out["select_photo"] = sum(photo) / len(photo)
+                if agree:
+                    out["select_anchor"] = sum(agree) / len(agree)
+            return out
         if self.cfg.select == "val":
             return {"select_score": metrics["val_student_epe"]} if "val_student_epe" in metrics else {}
         return {}

@@ -17,10 +17,17 @@ A checkpoint whose disparity is right makes the two views agree: the right view,
 ``lrc_tol(d) = lrc_abs + lrc_rel * d`` grows with the disparity, so the rule does not depend on the
 image resolution (a resize by s scales d and its errors by s). No label is read anywhere: the
 images are the only input (tests poison the labels and get the same choice).
+
+With classical anchors (self-training's ``anchor=sgbm``: OpenCV SGBM's left-right-checked
+disparities of the same unlabelled images, computed once from the images alone) the score also
+counts the share of anchored pixels where the prediction disagrees with the anchor by more than
+``lrc_tol(anchor)`` (:func:`anchor_disagreement`, in [0, 1] like the photometric term), and the
+selection score is ``(1 - anchor_share) * photometric + anchor_share * disagreement``.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -41,12 +48,15 @@ class SelectionConfig:
     lrc_abs: float = 1.0
     lrc_rel: float = 0.02
     contrast_floor: float = 2.0  # grey levels: keeps flat regions from amplifying noise
+    anchor_share: float = 0.5  # weight of the anchor disagreement when anchors are given
 
     def __post_init__(self) -> None:
         if self.window < 3 or self.window % 2 == 0:
             raise InputError(f"selection window must be an odd number >= 3, got {self.window}")
         if min(self.cap, self.contrast_floor) <= 0 or self.lrc_abs < 0 or self.lrc_rel < 0:
             raise InputError("selection cap and contrast_floor must be > 0, lrc_abs/lrc_rel >= 0")
+        if not 0 <= self.anchor_share <= 1:
+            raise InputError(f"selection anchor_share must be in [0, 1], got {self.anchor_share}")
 
 
 def _normalise(img: torch.Tensor, window: int, floor: float) -> torch.Tensor:
@@ -79,27 +89,52 @@ def score_prediction(left, right, disp_left, disp_right, cfg: SelectionConfig = 
     return float(pair_error_map(left, right, disp_left, disp_right, cfg).mean())
 
 
+def anchor_disagreement(disp: torch.Tensor, anchor: torch.Tensor, cfg: SelectionConfig = SelectionConfig()) -> float:
+    """Share of the anchored pixels (finite ``anchor``) where ``|disp - anchor| > lrc_tol(anchor)``;
+    NaN when no pixel is anchored. ``disp`` and ``anchor`` broadcast (e.g. 1,1,H,W and 1,H,W)."""
+    anchor = anchor.to(disp.device, torch.float32)
+    ok = torch.isfinite(anchor).expand_as(disp)
+    if not bool(ok.any()):
+        return float("nan")
+    a = torch.nan_to_num(anchor).expand_as(disp)
+    bad = ((disp.float() - a).abs() > cfg.lrc_abs + cfg.lrc_rel * a.abs()) | ~torch.isfinite(disp)
+    return float(bad[ok].float().mean())
+
+
 def unsupervised_score(model, dataset, *, indices=None, iters: int | None = None,
-                       device: torch.device | str = "cpu",
-                       cfg: SelectionConfig = SelectionConfig()) -> dict[str, float]:
+                       device: torch.device | str = "cpu", cfg: SelectionConfig = SelectionConfig(),
+                       anchors: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
     """Label-free score of ``model`` on images ``indices`` of ``dataset`` (default: all).
 
-    Returns ``{"score": mean over images, "per_image": {name: score}}`` (lower is better).
-    Only ``sample.left`` and ``sample.right`` are read.
+    Returns ``{"score": mean over images, "per_image": {name: score}, "photo": {name: photometric
+    + left-right term}}`` (lower is better); with ``anchors`` (``{name: 1,H,W}``, NaN = no anchor,
+    for example from ``sgbm_anchor``) also ``"anchor": {name: disagreement}``, and each image's
+    score mixes both (module doc). Only ``sample.left`` and ``sample.right`` are read.
     """
     idx = list(range(len(dataset))) if indices is None else list(indices)
     if not idx:
         raise InputError("unsupervised_score: no images to score")
     per_image: dict[str, float] = {}
+    photo: dict[str, float] = {}
+    agree: dict[str, float] = {}
     with teacher_mode(model, torch.device(device).type):
         for i in idx:
             sample = dataset[i]
+            name = sample.name or str(i)
             left = sample.left[None].to(device).float()
             right = sample.right[None].to(device).float()
             d_l = _run(model, left, right, iters, keep=1).disp.float()  # final prediction only
             d_r = predict_right(model, left, right, iters)
-            per_image[sample.name or str(i)] = score_prediction(left, right, d_l, d_r, cfg)
-    return {"score": sum(per_image.values()) / len(per_image), "per_image": per_image}
+            photo[name] = per_image[name] = score_prediction(left, right, d_l, d_r, cfg)
+            if anchors is not None and name in anchors:
+                agree[name] = anchor_disagreement(d_l, anchors[name], cfg)
+                if agree[name] == agree[name]:  # no anchored pixel: the photometric term alone
+                    per_image[name] = (1 - cfg.anchor_share) * photo[name] + cfg.anchor_share * agree[name]
+    out: dict[str, Any] = {"score": sum(per_image.values()) / len(per_image), "per_image": per_image,
+                           "photo": photo}
+    if anchors is not None:
+        out["anchor"] = agree
+    return out
 
 
 def spread_indices(n: int, k: int) -> list[int]:
