@@ -142,6 +142,10 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     best = json.loads((out / "best_student.json").read_text())
     res = {"seconds": seconds, "rho": rho, "selected_step": best["step"],
            "checks": [(r["step"], r["select_score"], r["val_student_epe"]) for r in checks]}
+    terms = [k for k in ("select_photo", "select_anchor") if checks and all(k in r for r in checks)]
+    if terms:  # with anchors: each term of the score on its own, for the record
+        res["terms"] = {k: [r[k] for r in checks] for k in terms}
+        res["rho_terms"] = {k: spearman(res["terms"][k], [r["val_student_epe"] for r in checks]) for k in terms}
     for tag, path in (("selected", paths["best_student"]), ("last", paths["student"])):
         model = load_checkpoint(path)
         res[tag] = {name: evaluate_model(model, args.root, "test", s) for name, s in SIZES}
@@ -202,6 +206,10 @@ def write_report(path: Path, result: dict) -> None:
         if any(r == r for r in row.get("rho", [])):  # not for select=last rows (all NaN)
             lines.append(f"- {row['name']}: " + ", ".join(f"{r:.2f}" for r in row["rho"]) +
                          f" (selected steps: {', '.join(str(s) for s in row['selected_steps'])})")
+            per_term = [run.get("rho_terms") for run in row.get("runs", [])]
+            if per_term and all(per_term):
+                lines.append("  - the score's terms alone: " + "; ".join(
+                    f"{k[len('select_'):]} " + ", ".join(f"{t[k]:.2f}" for t in per_term) for k in per_term[0]))
     conf = result.get("confidence")
     if conf:
         maps = ("w_soft", "w_rc", "w_ic", "lrc", "dde")

@@ -10,6 +10,14 @@ Variants (all with batch 4 crops of 96x192, the defaults of ``SelfTrainConfig`` 
   stored     unlabelled images at their stored size
   mixed      both: each image at 0.5 and at 1.0 (two datasets of equal weight)
   mixed+src  mixed, plus one labelled synthetic ``source_wide`` pair in every batch
+  anchored   half, with OpenCV SGBM's left-right-checked disparities as anchors (anchor=sgbm;
+             the label-free selection then also counts agreement with them)
+  anchored-crop  anchored with the teacher on the crops (teacher_input=crop, as the demo on
+             the user's pairs)
+
+With ``--curve`` the half-size EPE of the (same, train) images is logged at every selection check
+(read for this report only), and Spearman's rho between it and the selection score (and each of
+the score's terms) across the checks is stored per variant.
 
     python benchmarks/real_recipe.py --root ../shared/data/real --steps 100 --threads 1
 """
@@ -40,6 +48,8 @@ def variants(root: str):
         "stored": dict(datasets=(unl(1.0),)),
         "mixed": dict(datasets=(unl(0.5), unl(1.0))),
         "mixed+src": dict(datasets=(unl(0.5), unl(1.0)), labelled=src, labelled_per_batch=1),
+        "anchored": dict(datasets=(unl(0.5),), anchor="sgbm"),
+        "anchored-crop": dict(datasets=(unl(0.5),), anchor="sgbm", teacher_input="crop"),
     }
 
 
@@ -64,6 +74,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--only", nargs="*")
+    p.add_argument("--checks", type=int, default=5, help="selection checks per run")
+    p.add_argument("--curve", action="store_true",
+                   help="log the train images' half-size EPE at every check (report only) and rho")
     p.add_argument("--work", default="runs/real_recipe")
     p.add_argument("--json", default="docs/real_recipe.json")
     args = p.parse_args(argv)
@@ -81,12 +94,28 @@ def main(argv=None) -> int:
         if args.only and name not in args.only:
             continue
         ema_every = args.ema_every if args.ema_every == "never" else int(args.ema_every)
+        every = args.steps // args.checks
+        curve = {}
+        if args.curve:
+            from cststereo.engine.batches import DatasetSpec
+
+            curve = dict(val_every=every, val_dataset=DatasetSpec(
+                "folder", {"root": args.root, "split": "train", "scale": 0.5}))
         cfg = SelfTrainConfig(init=args.init, steps=args.steps, ema_every=ema_every, seed=args.seed,
-                              select="unsupervised", select_every=args.steps // 5,
-                              save_every=args.steps // 5, **over)
+                              select="unsupervised", select_every=every, save_every=every, **curve, **over)
         t0 = time.time()
         paths = selftrain(cfg, Path(args.work) / name, progress=False, tensorboard=False)
         row = {"seconds": time.time() - t0}
+        if args.curve:
+            from real_adaptation import spearman
+
+            log = [json.loads(line) for line in (Path(args.work) / name / "log.jsonl").read_text().splitlines()]
+            checks = [r for r in log if "select_score" in r and "val_student_epe" in r]
+            keys = [k for k in ("select_score", "select_photo", "select_anchor") if all(k in r for r in checks)]
+            row["checks"] = [{"step": r["step"], "epe": r["val_student_epe"], **{k: r[k] for k in keys}}
+                             for r in checks]
+            row["rho"] = {k: spearman([r[k] for r in checks], [r["val_student_epe"] for r in checks])
+                          for k in keys}
         for tag, key in (("selected", "best_student"), ("last", "student")):
             row[tag] = score(load_checkpoint(paths[key]), args.root)
         res[name] = row
