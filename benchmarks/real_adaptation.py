@@ -115,15 +115,16 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
     from cststereo.models import load_checkpoint
 
-    unl = DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": args.train_scale})
+    unls = tuple(DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": s})
+                 for s in args.train_scale)  # several scales: one dataset each, equal weight
     val = DatasetSpec("folder", {"root": args.root, "split": "test", "scale": 0.5})
-    labelled, n_lab, datasets, select = (), args.source_per_batch, (unl,), "unsupervised"
+    labelled, n_lab, datasets, select = (), args.source_per_batch, unls, "unsupervised"
     if args.source_per_batch:
         labelled = (DatasetSpec("synthetic", {"preset": args.source_preset, "n": 100_000,
                                               "size": [128, 256], "seed": 7}),)
     if overrides.get("oracle"):  # the unlabelled images' own labels, every sample of the batch
         overrides = {k: v for k, v in overrides.items() if k != "oracle"}
-        labelled, n_lab, datasets, select = (unl,), args.batch_size, (), "last"
+        labelled, n_lab, datasets, select = unls, args.batch_size, (), "last"
     cfg = SelfTrainConfig(
         init=init, datasets=datasets, labelled=labelled, labelled_per_batch=n_lab,
         val_dataset=val, val_every=args.check_every, select=select, select_images=args.select_images,
@@ -171,7 +172,8 @@ def write_report(path: Path, result: dict) -> None:
         "",
         f"Start checkpoint: `{result['init']}`. Self-training: {result['steps']} steps, batch "
         f"{result['batch_size']} crops of {result['crop'][0]}x{result['crop'][1]} from the unlabelled "
-        f"`train` split at scale {result['train_scale']} (labels never read), K = {result['ema_every']}, "
+        f"`train` split (the `test` split for the transductive rows) at scale "
+        f"{' and '.join(str(x) for x in np.atleast_1d(result['train_scale']))} (labels never read), K = {result['ema_every']}, "
         f"lambda = {result['ema_decay']}, lr {result['lr']}, "
         f"{result['source_per_batch']} labelled synthetic `{result['source_preset']}` pair(s) per batch; "
         f"student chosen by the label-free criterion every {result['check_every']} steps. "
@@ -247,7 +249,8 @@ def main() -> None:
     ap.add_argument("--check-every", type=int, default=20)
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--crop", type=int, nargs=2, default=(96, 192))
-    ap.add_argument("--train-scale", type=float, default=0.5)
+    ap.add_argument("--train-scale", type=float, nargs="+", default=[0.5],
+                    help="scale(s) of the unlabelled images (several: one dataset each, equal weight)")
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--ema-every", type=int, default=20)
     ap.add_argument("--ema-decay", type=float, default=0.99)

@@ -14,6 +14,7 @@ Variants (all with batch 4 crops of 96x192, the defaults of ``SelfTrainConfig`` 
              the label-free selection then also counts agreement with them)
   anchored-crop  anchored with the teacher on the crops (teacher_input=crop, as the demo on
              the user's pairs)
+  anchored-mixed  mixed, with the anchors
 
 With ``--curve`` the half-size EPE of the (same, train) images is logged at every selection check
 (read for this report only), and Spearman's rho between it and the selection score (and each of
@@ -50,6 +51,7 @@ def variants(root: str):
         "mixed+src": dict(datasets=(unl(0.5), unl(1.0)), labelled=src, labelled_per_batch=1),
         "anchored": dict(datasets=(unl(0.5),), anchor="sgbm"),
         "anchored-crop": dict(datasets=(unl(0.5),), anchor="sgbm", teacher_input="crop"),
+        "anchored-mixed": dict(datasets=(unl(0.5), unl(1.0)), anchor="sgbm"),
     }
 
 

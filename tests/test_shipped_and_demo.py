@@ -63,6 +63,7 @@ def test_demo_quick_writes_report_json_and_predictions(quick_demo):
     for phase in ("before", "after", "after_teacher"):
         for data in ("real_test", "motorcycle"):
             assert keys <= set(res[phase][data]), (phase, data)
+    assert res["anchor"] == "none"  # anchor=auto: the bundled scenes self-train without anchors
     if baselines.have_opencv():  # make installs it; SGBM sits beside the networks in the table
         assert keys <= set(res["sgbm"]["real_test"]) and keys <= set(res["sgbm"]["motorcycle"])
     per_scene = res["per_scene_epe"]["real_test"]
@@ -146,17 +147,48 @@ def test_demo_on_user_pairs_with_and_without_gt(tmp_path):
     res = json.loads((tmp_path / "with_gt" / "metrics.json").read_text())
     assert {"user_pairs", "real_test"} <= set(res["before"]) and "user_pairs" in res["confidence"]
     assert res["main_set"] == "user_pairs" and res["teacher_input"] == "crop"
+    log = [json.loads(x) for x in open(tmp_path / "with_gt" / "selftrain" / "log.jsonl")]
+    if importlib.util.find_spec("cv2"):  # anchor=auto on the user's pairs: SGBM anchors, crop teacher
+        assert res["anchor"] == "sgbm" and "SGBM" in res["selection"]
+        assert all(0 < r["anchor_frac"] < 1 for r in log if "loss" in r)
+        assert all("select_anchor" in r for r in log if "select_score" in r)
+    else:
+        assert res["anchor"] == "none" and "OpenCV is missing" in res["anchor_note"]
     gt, valid = io.read_disparity(tmp_path / "mine" / "disp" / "000001.pfm")
     pred = io.read_pfm(tmp_path / "with_gt" / "predictions" / "user_pairs" / "000001_before.pfm")
     assert pred.shape == gt.shape
-    anchor = ["--anchor", "sgbm"] if importlib.util.find_spec("cv2") else []  # SGBM anchors, crop teacher
-    assert main(["demo", "--out", str(tmp_path / "no_gt"), *common, *anchor]) == 0
+    assert main(["demo", "--out", str(tmp_path / "no_gt"), *common, "--anchor", "none"]) == 0
     res = json.loads((tmp_path / "no_gt" / "metrics.json").read_text())
-    assert set(res["before"]) == {"real_test"}
-    if anchor:
-        assert res["anchor"] == "sgbm" and "SGBM" in res["selection"]
-        log = [json.loads(x) for x in open(tmp_path / "no_gt" / "selftrain" / "log.jsonl")]
-        assert all(0 < r["anchor_frac"] < 1 for r in log if "loss" in r)
-        assert all("select_anchor" in r for r in log if "select_score" in r)
+    assert set(res["before"]) == {"real_test"} and res["anchor"] == "none"
+    log = [json.loads(x) for x in open(tmp_path / "no_gt" / "selftrain" / "log.jsonl")]
+    assert not any("anchor_frac" in r or "select_anchor" in r for r in log)
     assert (tmp_path / "no_gt" / "predictions" / "user_pairs" / "000000_after.pfm").exists()
     assert (tmp_path / "no_gt" / "report.html").exists()
+
+
+def test_demo_anchor_resolution(monkeypatch):
+    """anchor=auto: SGBM anchors on the user's pairs when OpenCV is there, none on the bundled
+    scenes or without OpenCV (said in the note); anchor=sgbm without OpenCV fails before any work."""
+    from cststereo.engine import demo
+    from cststereo.errors import ConfigError
+
+    user = demo.DemoConfig(left=("l.png",), right=("r.png",))
+    assert demo.resolve_anchor(demo.DemoConfig())[0] == "none"
+    assert demo.resolve_anchor(replace_cfg(user, anchor="none"))[0] == "none"
+    def missing(what="SGBM"):
+        raise ConfigError(f"{what} needs OpenCV")
+
+    monkeypatch.setattr(baselines, "have_opencv", lambda: False)
+    monkeypatch.setattr(baselines, "require_opencv", missing)
+    mode, note = demo.resolve_anchor(user)
+    assert mode == "none" and "OpenCV is missing" in note
+    with pytest.raises(ConfigError, match="anchor=sgbm needs OpenCV"):
+        demo.resolve_anchor(replace_cfg(user, anchor="sgbm"))
+    monkeypatch.setattr(baselines, "have_opencv", lambda: True)
+    assert demo.resolve_anchor(user)[0] == "sgbm"
+
+
+def replace_cfg(cfg, **kw):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)

@@ -17,7 +17,10 @@ The full run takes about 6 minutes on 2 cores, --quick about 1 minute.
 
 With --left/--right the same job runs on your own rectified pairs (files, folders or globs);
 the teacher then runs on the training crops, so a step costs the same whatever the number
-and size of your images. --gt (optional) is used only for the before/after evaluation.
+and size of your images, and (with OpenCV installed) OpenCV SGBM's left-right-checked
+disparities of your images replace the teacher's pseudo-labels where SGBM finds one
+(--anchor, default auto; an option of this project, not the paper's). --gt (optional) is used
+only for the before/after evaluation.
 
 Examples:
   cststereo demo --out demo_out
@@ -39,11 +42,12 @@ def add_arguments(p) -> None:
                      "the self-training, and the report's maps are at that size (default 0.5 for Motorcycle, "
                      "1 for your pairs)")
     p.add_argument("--steps", type=int, default=None, help="self-training steps (default 240, --quick 12)")
-    p.add_argument("--anchor", choices=("none", "sgbm"), default=None,
+    p.add_argument("--anchor", choices=("auto", "none", "sgbm"), default=None,
                    help="sgbm: OpenCV SGBM's left-right-checked disparities of the unlabelled images replace "
                         "the teacher's pseudo-labels where SGBM has one, and count in the label-free choice "
                         "of the student (an option of this project, not the paper's; needs "
-                        "opencv-python-headless; default none)")
+                        "opencv-python-headless). Default auto: sgbm on your --left/--right pairs when OpenCV "
+                        "is installed, none on the bundled scenes")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a DemoConfig value")
     p.add_argument("--seed", type=int, default=0)
     add_runtime_args(p)

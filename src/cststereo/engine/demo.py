@@ -53,8 +53,10 @@ class DemoConfig:
     # crops for the user's pairs (a step then costs the same whatever the number and size of images)
     teacher_input: Literal["auto", "full", "crop"] = "auto"
     # "sgbm": OpenCV SGBM's left-right-checked disparities of the unlabelled images replace the
-    # pseudo-labels where they exist and join the label-free selection (SelfTrainConfig.anchor)
-    anchor: Literal["none", "sgbm"] = "none"
+    # pseudo-labels where they exist and join the label-free selection (SelfTrainConfig.anchor);
+    # "auto": sgbm on the user's pairs when OpenCV is installed (self-training on the images one
+    # wants depth for, where the anchors were measured to help), none on the bundled scenes
+    anchor: Literal["auto", "none", "sgbm"] = "auto"
     sgbm: bool = True  # compare with OpenCV SGBM when opencv-python-headless is installed
     seed: int = 0
     device: str = "cpu"
@@ -114,6 +116,23 @@ def _sgbm_scores(evals: dict, enabled: bool) -> tuple[dict, dict, str]:
                                "background side")
 
 
+def resolve_anchor(cfg: DemoConfig) -> tuple[str, str]:
+    """(the anchor mode the self-training uses, a sentence for the report)."""
+    from cststereo.baselines import have_opencv, require_opencv
+
+    if cfg.anchor == "sgbm":
+        require_opencv("anchor=sgbm")  # before any work
+        return "sgbm", "SGBM anchors (anchor=sgbm)"
+    if cfg.anchor == "none":
+        return "none", "no anchors (anchor=none)"
+    if not cfg.left:
+        return "none", "no anchors (anchor=auto: the bundled scenes self-train without them)"
+    if not have_opencv():
+        return "none", ("no anchors (anchor=auto, but OpenCV is missing: pip install "
+                        "opencv-python-headless to self-train with SGBM anchors)")
+    return "sgbm", "SGBM anchors (anchor=auto on your pairs)"
+
+
 def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """Run the whole job; returns the metrics.json content (also written to ``out_dir``)."""
     from cststereo.engine.confidence import evaluate_confidence
@@ -126,6 +145,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
+    anchor, anchor_note = resolve_anchor(cfg)
     evals, unl_specs, main_key = _datasets(cfg)
     model = load_checkpoint(cfg.checkpoint, device=cfg.device)
     say = (lambda s: print(s, flush=True)) if progress else (lambda s: None)
@@ -166,12 +186,12 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
             conf_curves = c["curves"]
     teacher_input = cfg.teacher_input if cfg.teacher_input != "auto" else ("crop" if cfg.left else "full")
     say(f"[3/4] self-training for {cfg.steps} steps on the unlabelled real images "
-        f"(teacher on the {'crops' if teacher_input == 'crop' else 'full images, cached'})")
+        f"(teacher on the {'crops' if teacher_input == 'crop' else 'full images, cached'}; {anchor_note})")
     st_cfg = SelfTrainConfig(
         init=str(resolve_checkpoint(cfg.checkpoint)), datasets=tuple(unl_specs), select="unsupervised",
         select_images=cfg.select_images, select_every=cfg.check_every, batch_size=cfg.batch_size,
         crop=cfg.crop, steps=cfg.steps, lr=cfg.lr, filters=filt, ema_every=cfg.ema_every,
-        ema_decay=cfg.ema_decay, teacher_input=teacher_input, anchor=cfg.anchor, seed=cfg.seed,
+        ema_decay=cfg.ema_decay, teacher_input=teacher_input, anchor=anchor, seed=cfg.seed,
         save_every=cfg.check_every, log_every=5, device=cfg.device)
     run_dir = out / "selftrain"
     paths = selftrain(st_cfg, run_dir, progress=progress, tensorboard=False)
@@ -195,10 +215,10 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
         "selection": ("student checkpoint with the lowest label-free score (photometric error of the "
                       "right view warped by the prediction + left-right consistency"
                       + (", half and half with the share of SGBM-anchored pixels it disagrees with"
-                         if cfg.anchor == "sgbm" else "")
+                         if anchor == "sgbm" else "")
                       + f", {cfg.select_images} unlabelled images, every {cfg.check_every} steps, step 0 "
                       "included); no ground truth used to train or to choose"),
-        "anchor": cfg.anchor,
+        "anchor": anchor, "anchor_note": anchor_note,
         "config": to_dict(cfg), "checkpoint": cfg.checkpoint,
     }
     write_json(out / "metrics.json", result)

@@ -88,7 +88,8 @@ def build_demo_report(out: Path, result: dict, main_ds, before_model, before: np
     sections = []
     intro = (f"{result['checkpoint']} self-trained with consistency-aware pseudo-labels for {result['steps']} "
              f"steps in {result['seconds']:.0f} s on unlabelled real images (their labels are never read). "
-             f"{result['resolution']}.")
+             f"{result['resolution']}."
+             + (f" Pseudo-labels: {result['anchor_note']}." if result.get("anchor_note") else ""))
     sections.append(Section(
         "The checkpoint to keep",
         text=f"Keep {result['keep']}. Chosen by the {result['selection']}."))
