@@ -184,7 +184,10 @@ def test_selection_reads_no_label(init_ckpt, tmp_path, anchor):
             with pytest.raises(Exception):
                 build_dataset("folder", root=str(root))[0]  # the labels really are unreadable
         spec = DatasetSpec("folder", {"root": str(root), "split": "train", "scale": 0.25})
-        cfg = SelfTrainConfig(init=init_ckpt, datasets=(spec,), batch_size=1, crop=crop, steps=4,
+        # with anchors: the same images at two scales too (two datasets, same names, own anchors)
+        specs = (spec, DatasetSpec("folder", {"root": str(root), "split": "train", "scale": 0.3})) \
+            if anchor == "sgbm" else (spec,)
+        cfg = SelfTrainConfig(init=init_ckpt, datasets=specs, batch_size=1, crop=crop, steps=4,
                               train_iters=2, filters=FilterConfig(iters=3), ema_every=2, save_every=2,
                               select="unsupervised", select_images=2, select_every=2, log_every=1, seed=1,
                               **extra)

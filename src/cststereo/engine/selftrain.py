@@ -444,8 +444,10 @@ class _Selector:
             self.best.update(json.loads(self.info_path.read_text()))
         self.images: list[tuple[Any, list[int]]] = []
         self.use_anchors = cfg.select == "unsupervised" and cfg.anchor != "none" and cfg.select_anchors
-        self.anchor_ranges: dict[str, float] = {}  # image name -> SGBM range (kept for an exact resume)
-        self._anchors: dict[str, torch.Tensor] = {}
+        # "dataset position/image name" -> SGBM range (kept for an exact resume); the same image may
+        # come in several datasets (scales), each with its own anchor
+        self.anchor_ranges: dict[str, float] = {}
+        self._anchors: dict[int, dict[str, torch.Tensor]] = {}
         if cfg.select == "unsupervised":
             if unlabelled is None:
                 raise ConfigError("select=unsupervised scores the unlabelled images, but this run has "
@@ -467,18 +469,20 @@ class _Selector:
         self.best = dict(state["best"])
         self.anchor_ranges = dict(state.get("anchor_ranges", {}))
 
-    def _anchors_of(self, model, ds, idx: list[int]) -> dict[str, torch.Tensor]:
-        """SGBM anchors of the selection images, computed once; the range of each comes from the
-        first model scored (the start model; a resumed run reuses the stored ranges)."""
+    def _anchors_of(self, model, j: int, ds, idx: list[int]) -> dict[str, torch.Tensor]:
+        """SGBM anchors of the selection images of dataset ``j``, computed once; the range of each
+        comes from the first model scored (the start model; a resumed run reuses the stored ranges)."""
+        anchors = self._anchors.setdefault(j, {})
         for i in idx:
             sample = ds[i]
             name = sample.name or str(i)
-            if name not in self._anchors:
-                if name not in self.anchor_ranges:
+            key = f"{j}/{name}"
+            if name not in anchors:
+                if key not in self.anchor_ranges:
                     pred = full_prediction(model, sample.left, sample.right, self.device, self.cfg.val_iters)
-                    self.anchor_ranges[name] = anchor_range(pred)
-                self._anchors[name] = sgbm_anchor(sample.left, sample.right, self.anchor_ranges[name])
-        return self._anchors
+                    self.anchor_ranges[key] = anchor_range(pred)
+                anchors[name] = sgbm_anchor(sample.left, sample.right, self.anchor_ranges[key])
+        return anchors
 
     def score(self, model, metrics: dict[str, Any]) -> dict[str, Any]:
         """The selection metrics of ``model`` (``select_score``: lower is better)."""
@@ -486,8 +490,8 @@ class _Selector:
             from cststereo.selftrain.selection import unsupervised_score
 
             scores, photo, agree = [], [], []
-            for ds, idx in self.images:
-                anchors = self._anchors_of(model, ds, idx) if self.use_anchors else None
+            for j, (ds, idx) in enumerate(self.images):
+                anchors = self._anchors_of(model, j, ds, idx) if self.use_anchors else None
                 r = unsupervised_score(model, ds, indices=idx, iters=self.cfg.val_iters, device=self.device,
                                        anchors=anchors)
                 scores += list(r["per_image"].values())
