@@ -73,8 +73,12 @@ def _weights(path):
     return load_checkpoint(path).state_dict()
 
 
-def test_deterministic_and_resume_exact(init_ckpt, tmp_path):
-    cfg = _cfg(init_ckpt)
+@pytest.mark.parametrize("extra", [{}, {"anchor": "sgbm", "teacher_input": "crop", "crop": (44, 80)}],
+                         ids=["plain", "anchors-crop"])
+def test_deterministic_and_resume_exact(init_ckpt, tmp_path, extra):
+    if extra:
+        pytest.importorskip("cv2")
+    cfg = _cfg(init_ckpt, **extra)
     a = selftrain(cfg, tmp_path / "a", progress=False, tensorboard=False)
     b = selftrain(cfg, tmp_path / "b", progress=False, tensorboard=False)
     wa, wb = _weights(a["student"]), _weights(b["student"])
@@ -204,6 +208,29 @@ def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_
     teacher.version += 1  # a new teacher: new pseudo-labels, the same anchors
     again = lab(("u", 0, 0), s.left, s.right)
     assert calls == [] and torch.equal(again["disp"][ok], sg[ok])
+    # an image first drawn after the teacher moved: its range still comes from the start model
+    import cststereo.engine.selftrain as st
+
+    ranges = []
+    real_anchor = st.sgbm_anchor
+    monkeypatch.setattr(st, "sgbm_anchor", lambda l, r, m: ranges.append(m) or real_anchor(l, r, m))
+    class Far(torch.nn.Module):  # a very different teacher: 40 px everywhere
+        eval_iters = 3
+
+        def forward(self, left, right, iters=None, **kw):
+            from types import SimpleNamespace
+
+            d = torch.full_like(left[:, :1], 40.0)
+            return SimpleNamespace(disp=d, disp_iters=[d] * 3, aux={})
+
+    teacher.module = Far()
+    s1 = ds[1]
+    lab(("u", 0, 1), s1.left, s1.right)
+    start = load_checkpoint(init_ckpt)
+    expect = st.anchor_range(st.full_prediction(start, s1.left, s1.right, "cpu", cfg.iters))
+    moved = st.anchor_range(st.full_prediction(teacher.module, s1.left, s1.right, "cpu", cfg.iters))
+    assert abs(moved - expect) > 1.0  # the check can tell them apart
+    assert ranges == [pytest.approx(expect, rel=1e-6)]
     with pytest.raises(Exception, match="anchor_weight must be > 0"):
         _cfg(init_ckpt, anchor="sgbm", anchor_weight=0.0)
     # a training step logs the share of anchored pixels

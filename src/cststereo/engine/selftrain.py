@@ -8,6 +8,7 @@ loss, and move the teacher towards the student every K steps.
 """
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import dataclass
@@ -117,6 +118,10 @@ class PseudoLabeller:
         self.anchor, self.anchor_weight = anchor, float(anchor_weight)
         self._cache: dict[tuple, dict[str, torch.Tensor]] = {}
         self._anchors: dict[tuple, torch.Tensor] = {}  # per image, whatever the teacher's version
+        # the anchors' search ranges come from the START model (the teacher as it is now, before a
+        # resumed run loads its state), so that they do not depend on when an image is first drawn
+        # or on a resume; a frozen copy is kept only when anchors are on
+        self._start = copy.deepcopy(teacher.module).requires_grad_(False) if anchor != "none" else None
         self._version = teacher.version
         self.hits = self.misses = 0
 
@@ -142,11 +147,12 @@ class PseudoLabeller:
     def anchor_for(self, key: tuple, left: torch.Tensor, right: torch.Tensor,
                    teacher_disp: torch.Tensor | None = None) -> torch.Tensor:
         """The full image's anchor 1,H,W (NaN = none), computed once per image. Its search range
-        comes from ``teacher_disp`` (the teacher's full-image pseudo-label) or, when the teacher
-        only sees crops, from one plain full-image pass of the current teacher."""
+        comes from the start model's full-image prediction: ``teacher_disp`` (the teacher's
+        pseudo-label) while the teacher is still the start model, else one plain pass of the
+        kept start model (teacher on the crops, or the image first drawn after an EMA update)."""
         if key not in self._anchors:
-            if teacher_disp is None:
-                teacher_disp = full_prediction(self.teacher.module, left, right, self.device, self.cfg.iters)
+            if teacher_disp is None or self.teacher.version != 0:
+                teacher_disp = full_prediction(self._start, left, right, self.device, self.cfg.iters)
             self._anchors[key] = sgbm_anchor(left, right, anchor_range(teacher_disp)).to(self.device)
         return self._anchors[key]
 
