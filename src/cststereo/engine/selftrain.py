@@ -72,7 +72,7 @@ class SelfTrainConfig(OptimConfig):
     # classical anchors (an option of this project, not the paper's): "sgbm" replaces the teacher's
     # pseudo-label, wherever OpenCV SGBM's left-right-checked disparity of the full unlabelled
     # image exists, by that disparity with weight anchor_weight (teacher and w_soft elsewhere);
-    # SGBM runs once per image, its range from the first teacher's prediction (labels never read)
+    # SGBM runs once per image, its range from the start model's prediction (labels never read)
     anchor: Literal["none", "sgbm"] = "none"
     anchor_weight: float = 1.0
     # with anchors, select=unsupervised also counts the share of the anchored pixels of its images
