@@ -373,7 +373,7 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     opt, sched = cfg.build_optimizer(student.parameters(), cfg.steps)
     wrapped = dist.wrap(student, device)
     step_fn = SelfTrainStep(wrapped, teacher, unl, lab, cfg, device, dist)
-    selector = _Selector(cfg, unl, out, resume and dist.is_main, device)
+    selector = _Selector(cfg, unl, out, resume and dist.is_main, device, labeller=step_fn.labeller)
     trainer = Trainer(wrapped, opt, sched, step_fn, total_steps=cfg.steps, grad_clip=cfg.grad_clip,
                       extra_state={"ema": teacher, "selector": selector},
                       max_nonfinite_in_a_row=cfg.max_nonfinite_in_a_row, dist=dist)
@@ -442,18 +442,17 @@ class _Selector:
     """Keeps ``best_student.safetensors`` (+ ``best_student.json``) by the config's ``select`` rule."""
 
     def __init__(self, cfg: SelfTrainConfig, unlabelled: StepBatches | None, out: Path, resume: bool,
-                 device: torch.device):
+                 device: torch.device, labeller: PseudoLabeller | None = None):
         self.cfg, self.out, self.device = cfg, out, device
         self.path, self.info_path = out / "best_student.safetensors", out / "best_student.json"
         self.best: dict[str, Any] = {"value": float("inf"), "step": None, "select": cfg.select}
         if resume and self.info_path.exists():
             self.best.update(json.loads(self.info_path.read_text()))
         self.images: list[tuple[Any, list[int]]] = []
-        self.use_anchors = cfg.select == "unsupervised" and cfg.anchor != "none" and cfg.select_anchors
-        # "dataset position/image name" -> SGBM range (kept for an exact resume); the same image may
-        # come in several datasets (scales), each with its own anchor
-        self.anchor_ranges: dict[str, float] = {}
-        self._anchors: dict[int, dict[str, torch.Tensor]] = {}
+        # with anchors the selection scores against the training's own anchors of its images (the
+        # labeller computes each once, its range from the start model, so a resume gets the same)
+        use = cfg.select == "unsupervised" and cfg.select_anchors and labeller is not None and labeller.anchor != "none"
+        self.labeller = labeller if use else None
         if cfg.select == "unsupervised":
             if unlabelled is None:
                 raise ConfigError("select=unsupervised scores the unlabelled images, but this run has "
@@ -467,27 +466,21 @@ class _Selector:
                 self.images.append((ds, spread_indices(n, k)))
 
     def state_dict(self) -> dict[str, Any]:
-        """The best choice so far and the anchors' ranges (saved with the trainer state for an
-        exact resume)."""
-        return {"best": dict(self.best), "anchor_ranges": dict(self.anchor_ranges)}
+        """The best choice so far (saved with the trainer state for an exact resume)."""
+        return {"best": dict(self.best)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best = dict(state["best"])
-        self.anchor_ranges = dict(state.get("anchor_ranges", {}))
 
-    def _anchors_of(self, model, j: int, ds, idx: list[int]) -> dict[str, torch.Tensor]:
-        """SGBM anchors of the selection images of dataset ``j``, computed once; the range of each
-        comes from the first model scored (the start model; a resumed run reuses the stored ranges)."""
-        anchors = self._anchors.setdefault(j, {})
+    def _anchors_of(self, j: int, ds, idx: list[int]) -> dict[str, torch.Tensor] | None:
+        """The training's anchors of the selection images of unlabelled dataset ``j`` (None
+        without anchors)."""
+        if self.labeller is None:
+            return None
+        anchors = {}
         for i in idx:
             sample = ds[i]
-            name = sample.name or str(i)
-            key = f"{j}/{name}"
-            if name not in anchors:
-                if key not in self.anchor_ranges:
-                    pred = full_prediction(model, sample.left, sample.right, self.device, self.cfg.val_iters)
-                    self.anchor_ranges[key] = anchor_range(pred)
-                anchors[name] = sgbm_anchor(sample.left, sample.right, self.anchor_ranges[key])
+            anchors[sample.name or str(i)] = self.labeller.anchor_for(("u", j, i), sample.left, sample.right)
         return anchors
 
     def score(self, model, metrics: dict[str, Any]) -> dict[str, Any]:
@@ -497,14 +490,14 @@ class _Selector:
 
             scores, photo, agree = [], [], []
             for j, (ds, idx) in enumerate(self.images):
-                anchors = self._anchors_of(model, j, ds, idx) if self.use_anchors else None
+                anchors = self._anchors_of(j, ds, idx)
                 r = unsupervised_score(model, ds, indices=idx, iters=self.cfg.val_iters, device=self.device,
                                        anchors=anchors)
                 scores += list(r["per_image"].values())
                 photo += list(r["photo"].values())
                 agree += [v for v in r.get("anchor", {}).values() if v == v]
             out = {"select_score": sum(scores) / len(scores)}
-            if self.use_anchors:  # the two terms, for the record
+            if self.labeller is not None:  # with anchors: the two terms, for the record
                 out["select_photo"] = sum(photo) / len(photo)
                 if agree:
                     out["select_anchor"] = sum(agree) / len(agree)
