@@ -247,6 +247,7 @@ def test_sgbm_anchors_with_the_teacher_on_the_crops(init_ckpt, monkeypatch):
     pseudo-label and weight elsewhere; the anchor's range comes from one full-image teacher pass."""
     pytest.importorskip("cv2")
     import cststereo.losses as losses
+    from cststereo import baselines
     from cststereo.engine.batches import step_generator
     from cststereo.engine.selftrain import _crop_box
     from cststereo.selftrain.teacher import teacher_pass
@@ -271,7 +272,7 @@ def test_sgbm_anchors_with_the_teacher_on_the_crops(init_ckpt, monkeypatch):
         with torch.no_grad():
             full = student(s.left[None], s.right[None], iters=cfg.filters.iters).disp[0]
         top = float(torch.quantile(full.flatten(), 0.99))
-        sg = cut(torch.from_numpy(baselines_views(s, max(16.0, 1.25 * top)))[None])
+        sg = cut(torch.from_numpy(baselines.sgbm_views(s.left, s.right, max(16.0, 1.25 * top), fill=False))[None])
         crop_out = teacher_pass(teacher.module, cut(s.left)[None], cut(s.right)[None], cfg.filters)
         ok = torch.isfinite(sg)
         assert 0.2 < float(ok.float().mean()) < 1.0
@@ -280,9 +281,3 @@ def test_sgbm_anchors_with_the_teacher_on_the_crops(init_ckpt, monkeypatch):
         assert torch.all(seen["weight"][b][ok] == 0.6)
         assert torch.allclose(seen["weight"][b][~ok], crop_out.weight[0][~ok], atol=1e-6)
     assert 0.0 < logs["anchor_frac"] < 1.0
-
-
-def baselines_views(sample, max_disp):
-    from cststereo import baselines
-
-    return baselines.sgbm_views(sample.left, sample.right, max_disp, fill=False)

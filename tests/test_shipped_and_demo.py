@@ -169,12 +169,13 @@ def test_demo_on_user_pairs_with_and_without_gt(tmp_path):
 def test_demo_anchor_resolution(monkeypatch):
     """anchor=auto: SGBM anchors on the user's pairs when OpenCV is there, none on the bundled
     scenes or without OpenCV (said in the note); anchor=sgbm without OpenCV fails before any work."""
+    from cststereo.config import replace
     from cststereo.engine import demo
     from cststereo.errors import ConfigError
 
     user = demo.DemoConfig(left=("l.png",), right=("r.png",))
     assert demo.resolve_anchor(demo.DemoConfig())[0] == "none"
-    assert demo.resolve_anchor(replace_cfg(user, anchor="none"))[0] == "none"
+    assert demo.resolve_anchor(replace(user, {"anchor": "none"}))[0] == "none"
     def missing(what="SGBM"):
         raise ConfigError(f"{what} needs OpenCV")
 
@@ -183,12 +184,6 @@ def test_demo_anchor_resolution(monkeypatch):
     mode, note = demo.resolve_anchor(user)
     assert mode == "none" and "OpenCV is missing" in note
     with pytest.raises(ConfigError, match="anchor=sgbm needs OpenCV"):
-        demo.resolve_anchor(replace_cfg(user, anchor="sgbm"))
+        demo.resolve_anchor(replace(user, {"anchor": "sgbm"}))
     monkeypatch.setattr(baselines, "have_opencv", lambda: True)
     assert demo.resolve_anchor(user)[0] == "sgbm"
-
-
-def replace_cfg(cfg, **kw):
-    import dataclasses
-
-    return dataclasses.replace(cfg, **kw)
