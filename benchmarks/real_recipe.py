@@ -79,11 +79,15 @@ def main(argv=None) -> int:
     p.add_argument("--checks", type=int, default=5, help="selection checks per run")
     p.add_argument("--curve", action="store_true",
                    help="log the train images' half-size EPE at every check (report only) and rho")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="SelfTrainConfig override for every variant run (e.g. lr=3e-4); the row's "
+                        "name gets the overrides appended")
     p.add_argument("--work", default="runs/real_recipe")
     p.add_argument("--json", default="docs/real_recipe.json")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
+    from cststereo.config import parse_overrides, replace
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
     from cststereo.models import load_checkpoint
 
@@ -92,9 +96,12 @@ def main(argv=None) -> int:
     if "pretrained" not in res:
         res["pretrained"] = score(load_checkpoint(args.init), args.root)
         print("pretrained", json.dumps(res["pretrained"]), flush=True)
-    for name, over in variants(args.root).items():
-        if args.only and name not in args.only:
+    overrides = parse_overrides(args.set)
+    suffix = "".join(f" {k}={v}" for k, v in overrides.items())
+    for variant, over in variants(args.root).items():
+        if args.only and variant not in args.only:
             continue
+        name = variant + suffix
         ema_every = args.ema_every if args.ema_every == "never" else int(args.ema_every)
         every = args.steps // args.checks
         curve = {}
@@ -105,13 +112,15 @@ def main(argv=None) -> int:
                 "folder", {"root": args.root, "split": "train", "scale": 0.5}))
         cfg = SelfTrainConfig(init=args.init, steps=args.steps, ema_every=ema_every, seed=args.seed,
                               select="unsupervised", select_every=every, save_every=every, **curve, **over)
+        cfg = replace(cfg, overrides)
+        run_dir = Path(args.work) / name.replace(" ", "_")
         t0 = time.time()
-        paths = selftrain(cfg, Path(args.work) / name, progress=False, tensorboard=False)
+        paths = selftrain(cfg, run_dir, progress=False, tensorboard=False)
         row = {"seconds": time.time() - t0}
         if args.curve:
             from real_adaptation import spearman
 
-            log = [json.loads(line) for line in (Path(args.work) / name / "log.jsonl").read_text().splitlines()]
+            log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
             checks = [r for r in log if "select_score" in r and "val_student_epe" in r]
             keys = [k for k in ("select_score", "select_photo", "select_anchor") if all(k in r for r in checks)]
             row["checks"] = [{"step": r["step"], "epe": r["val_student_epe"], **{k: r[k] for k in keys}}

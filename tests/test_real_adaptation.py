@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import torch
 
+from cststereo import config
 from cststereo.data.registry import build_dataset
 from cststereo.engine.batches import DatasetSpec
 from cststereo.engine.selftrain import SelfTrainConfig, selftrain
 from cststereo.errors import ConfigError, FileFormatError
-from cststereo.models import load_checkpoint
+from cststereo.models import load_checkpoint, read_checkpoint_metadata
 from cststereo.selftrain import selection
 from cststereo.selftrain.teacher import FilterConfig
 
@@ -226,6 +227,56 @@ def test_select_modes(init_ckpt, tmp_path):
     val = {r["step"]: r["val_student_epe"] for r in log if "val_student_epe" in r}
     best = json.loads((tmp_path / "val" / "best_student.json").read_text())
     assert best["step"] == min(val, key=val.get)
+
+
+def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better_score(
+        init_ckpt, tmp_path, monkeypatch, capsys):
+    """stop_patience=2: the run stops at the second check in a row that does not beat the best
+    score (scripted scores), keeps the best student, says so in the log, and a resume with
+    stop_patience=0 trains on to the end."""
+    from cststereo.engine import selftrain as st
+
+    scripted = iter([0.5, 0.4, 0.45, 0.41, 0.3, 0.2, 0.1])
+    calls = []
+
+    def fake_score(self, model, metrics):
+        calls.append(1)
+        return {"select_score": next(scripted)}
+
+    monkeypatch.setattr(st._Selector, "score", fake_score)
+    syn = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [48, 80], "seed": 5})
+    cfg = SelfTrainConfig(init=init_ckpt, datasets=(syn,), batch_size=1, crop=(32, 64), steps=12,
+                          train_iters=2, filters=FilterConfig(iters=3), ema_every=1, save_every=2,
+                          select_every=2, log_every=1, stop_patience=2)
+    out = tmp_path / "run"
+    paths = selftrain(cfg, out, progress=False, tensorboard=False)
+    log = [json.loads(x) for x in open(out / "log.jsonl")]
+    assert [r["step"] for r in log if "select_score" in r] == [0, 2, 4, 6]  # 0.5 0.4 0.45 0.41: stop
+    assert [(r["step"], r["best_step"]) for r in log if r.get("stopped_early")] == [(6, 2)]
+    assert json.loads((out / "best_student.json").read_text())["step"] == 2
+    assert torch.load(out / "trainer_state.pt", weights_only=True)["step"] == 6
+    assert read_checkpoint_metadata(paths["student"])["step"] == 6  # the last student is saved
+    selftrain(config.replace(cfg, {"stop_patience": 0}), out, resume=True, progress=False, tensorboard=False)
+    log = [json.loads(x) for x in open(out / "log.jsonl")]
+    assert [r["step"] for r in log if "select_score" in r] == [0, 2, 4, 6, 8, 10, 12]
+    assert json.loads((out / "best_student.json").read_text())["step"] == 12  # 0.3 0.2 0.1
+    # the CLI says where and why it stopped, and how to train on
+    from cststereo.cli import main
+
+    scripted = iter([0.5, 0.4, 0.45, 0.41])
+    rc = main(["selftrain", "--init", init_ckpt, "--unlabelled", "synthetic", "--data", "preset=source",
+               "--data", "n=2", "--data", "size=[48,80]", "--out", str(tmp_path / "cli"), "--no-progress",
+               "--set", "steps=12", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=2",
+               "--set", "filters.iters=3", "--set", "ema_every=1", "--set", "select_every=2",
+               "--set", "save_every=2", "--set", "stop_patience=2"])
+    text = capsys.readouterr().out
+    assert rc == 0
+    assert "stopped at step 6 of steps=12" in text and "--set stop_patience=0" in text
+    assert "the student of step 2" in text and "(6 updates" in text
+    with pytest.raises(ConfigError, match="select=last has no score"):
+        config.replace(cfg, {"select": "last"})
+    with pytest.raises(ConfigError, match="stop_patience must be >= 0"):
+        config.replace(cfg, {"stop_patience": -1})
 
 
 # ---------------------------------------------------------------- real self-training from the CLI

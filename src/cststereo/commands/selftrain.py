@@ -149,7 +149,14 @@ def run(args) -> int:
         return 0
     for k, v in paths.items():
         print(f"{k}: {v}")
-    print(recommendation(args.out, cfg))
+    step = saved_step(args.out)
+    if step < cfg.steps:  # label-free stopping (stop_patience) ended the run
+        import shlex
+
+        print(f"stopped at step {step} of steps={cfg.steps}: the selection score did not improve in "
+              f"{cfg.stop_patience} checks in a row (stop_patience). To train on anyway: cststereo selftrain "
+              f"--out {shlex.quote(str(args.out))} --resume --set stop_patience=0")
+    print(recommendation(args.out, cfg, step))
     return 0
 
 
@@ -170,8 +177,9 @@ def _with_scale(datasets, scale: float) -> list[dict]:
     return out
 
 
-def recommendation(out, cfg) -> str:
-    """One line naming the checkpoint of ``out`` to use next, and why."""
+def recommendation(out, cfg, step: int | None = None) -> str:
+    """One line naming the checkpoint of ``out`` to use next, and why (``step``: where the run
+    ended, if not at cfg.steps)."""
     import json
     from pathlib import Path
 
@@ -179,7 +187,8 @@ def recommendation(out, cfg) -> str:
 
     out = Path(out)
     every = parse_every(cfg.ema_every)
-    n_updates = 0 if every is None else cfg.steps // every
+    last = cfg.steps if step is None else step
+    n_updates = 0 if every is None else last // every
     moved = 1 - cfg.ema_decay ** n_updates
     teacher = ("the teacher never moved (it is the --init model)" if n_updates == 0 else
                f"teacher.safetensors is the EMA teacher ({n_updates} updates, each {1 - cfg.ema_decay:g} of the "
@@ -200,7 +209,7 @@ def recommendation(out, cfg) -> str:
         head = f"use: {out / 'best_student.safetensors'}: the student of step {step}, chosen by {why}"
         if step == 0 and rule != "last":
             head += "; it is the unchanged start (--init): no self-trained step scored better"
-        elif step == cfg.steps:
+        elif step == last:
             head += " (the last step)"
         return f"{head}. student.safetensors is the last step; {teacher}."
     return (f"use: {out / 'student.safetensors'}: the self-trained student of the last step (no checkpoint "

@@ -52,6 +52,9 @@ class SelfTrainConfig(OptimConfig):
     select: Literal["unsupervised", "val", "last"] = "unsupervised"
     select_images: int = 8
     select_every: int = 0
+    # label-free stopping: end the run once this many selection checks in a row have not lowered
+    # the best select_score (0: run all steps); with select=val the EPE on val_dataset decides
+    stop_patience: int = 0
     batch_size: int = 4
     crop: tuple[int, int] = (96, 192)
     steps: int = 1000
@@ -97,6 +100,11 @@ class SelfTrainConfig(OptimConfig):
             raise ConfigError(f"select_images must be >= 1, got {self.select_images}")
         if self.select_every < 0:
             raise ConfigError(f"select_every must be >= 0, got {self.select_every}")
+        if self.stop_patience < 0:
+            raise ConfigError(f"stop_patience must be >= 0, got {self.stop_patience}")
+        if self.stop_patience and self.select == "last":
+            raise ConfigError("stop_patience stops when the selection score stops improving; "
+                              "select=last has no score: use select=unsupervised or select=val")
         if self.anchor != "none" and not self.anchor_weight > 0:
             raise ConfigError(f"anchor_weight must be > 0, got {self.anchor_weight}")
 
@@ -407,6 +415,10 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
             if due_sel:
                 selector.consider(tr.module, step, metrics, meta)
         selector.best = dist.broadcast(selector.best)  # rank 0's choice on every rank
+        if cfg.stop_patience and step < tr.total_steps and selector.stale_checks(step) >= cfg.stop_patience:
+            tr.stop_requested = True  # the same decision on every rank (from the broadcast best)
+            if dist.is_main:
+                logger.write({"step": step, "stopped_early": True, "best_step": selector.best["step"]})
         if dist.is_main:
             atomic_torch_save(tr.state_dict(), state_path, keep_previous=True)
 
@@ -505,6 +517,12 @@ class _Selector:
         if self.cfg.select == "val":
             return {"select_score": metrics["val_student_epe"]} if "val_student_epe" in metrics else {}
         return {}
+
+    def stale_checks(self, step: int) -> int:
+        """Selection checks since the best one (0 when ``step`` is the best)."""
+        if self.best["step"] is None:
+            return 0
+        return (step - self.best["step"]) // self.cfg.select_interval
 
     def consider(self, model, step: int, metrics: dict[str, Any], meta: dict) -> None:
         from cststereo.models import save_checkpoint

@@ -384,8 +384,9 @@ def trim_log(path: str | os.PathLike, step: int) -> int:
 STATE_FILE = "trainer_state.pt"
 RUN_MARKERS = ("config.json", STATE_FILE, "log.jsonl")
 RUN_FILES = RUN_MARKERS + ("best_student.json", "trainer_state.prev.pt")
-# Config keys a resume may change: the length of the run, where it runs, the divergence patience.
-RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row")
+# Config keys a resume may change: the length of the run, where it runs, the divergence patience,
+# the label-free stopping patience (selftrain).
+RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row", "stop_patience")
 # Keys added after runs were saved without them: a saved config lacking one ran with this value.
 ADDED_KEYS = {"amp": "none", "max_nonfinite_in_a_row": 10}
 
