@@ -275,7 +275,7 @@ def main() -> None:
     from cststereo.errors import ConfigError
     from cststereo.models import load_checkpoint
 
-    t0 = time.time()
+    t0, commit = time.time(), git_commit()  # the code the run starts with, not a later commit
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
@@ -325,7 +325,7 @@ def main() -> None:
                   "rho", round(res["rho"], 2), f"{res['seconds']:.0f}s", flush=True)
         rows += [row, last_row]
     result = {
-        "rows": rows, "commit": git_commit(), "date": time.strftime("%Y-%m-%d"),
+        "rows": rows, "commit": commit, "date": time.strftime("%Y-%m-%d"),
         "minutes": (time.time() - t0) / 60, "threads": args.threads, "init": args.init,
         "command": "python " + " ".join(sys.argv), "steps": args.steps, "batch_size": args.batch_size,
         "crop": list(args.crop), "train_scale": args.train_scale, "ema_every": args.ema_every,

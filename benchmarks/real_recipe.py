@@ -91,6 +91,7 @@ def main(argv=None) -> int:
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
     from cststereo.models import load_checkpoint
 
+    commit = git_commit()  # the code the run starts with, not a later commit
     out_path = Path(args.json)
     res = json.loads(out_path.read_text())["rows"] if out_path.exists() else {}
     if "pretrained" not in res:
@@ -132,7 +133,7 @@ def main(argv=None) -> int:
         res[name] = row
         print(name, json.dumps(row), flush=True)
         out_path.parent.mkdir(parents=True, exist_ok=True)
-        out_path.write_text(json.dumps({"commit": git_commit(), "steps": args.steps, "seed": args.seed,
+        out_path.write_text(json.dumps({"commit": commit, "steps": args.steps, "seed": args.seed,
                                         "ema_every": args.ema_every, "init": args.init, "rows": res},
                                        indent=1))
     base = res["pretrained"]
