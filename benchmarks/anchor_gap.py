@@ -1,0 +1,91 @@
+"""Where a model loses to SGBM: its error on SGBM's left-right-checked pixels and on SGBM's holes.
+
+For every labelled scene of ``--split``: OpenCV SGBM as in ``real_adaptation.py``'s SGBM row
+(3-way, block 5, the scene's GT range); its left-right-checked pixels are the ones self-training
+with ``anchor=sgbm`` takes as anchors, the rest are its holes (which the SGBM row fills row-wise
+from the background side). Each model's full-image prediction and SGBM's filled map are scored
+on the two regions and on all GT pixels (mean over scenes of EPE px and bad-2 %, like the
+benchmark's tables), at each ``--scale``. A model that matched SGBM on its matched pixels and kept
+its own prediction in the holes would score ``share * SGBM_matched + (1 - share) * model_holes``.
+
+    python benchmarks/anchor_gap.py --root ../shared/data/real --split test \\
+        --model pretrained=selective_igev_tiny-synth --model student=runs/x/best_student.safetensors
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from _common import git_commit
+
+REGIONS = ("matched", "holes", "all")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", required=True, help="folder with left/ right/ disp/ splits.json")
+    p.add_argument("--split", default="test")
+    p.add_argument("--model", action="append", required=True, metavar="LABEL=CHECKPOINT",
+                   help="a model to score (name or file); repeat for several")
+    p.add_argument("--scale", type=float, nargs="+", default=[0.5, 1.0])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from cststereo.baselines import fill_holes, sgbm_views
+    from cststereo.data.registry import build_dataset
+    from cststereo.engine.selftrain import full_prediction
+    from cststereo.models import load_checkpoint
+
+    commit, t0 = git_commit(), time.time()
+    models = {}
+    for item in args.model:
+        label, _, ckpt = item.partition("=")
+        if not ckpt:
+            p.error(f"--model takes LABEL=CHECKPOINT, got {item!r}")
+        models[label] = load_checkpoint(ckpt)
+    result = {"commit": commit, "date": time.strftime("%Y-%m-%d"), "split": args.split,
+              "models": dict(m.partition("=")[::2] for m in args.model), "command": "python " + " ".join(sys.argv),
+              "scales": {}}
+    for scale in args.scale:
+        per = {name: {r: [] for r in REGIONS} for name in ("SGBM", *models)}
+        share = []
+        for s in build_dataset("folder", root=args.root, split=args.split, scale=scale):
+            gt = s.disp[0].numpy()
+            ok = np.isfinite(gt) & (s.valid[0].numpy() > 0 if s.valid is not None else True)
+            raw = sgbm_views(s.left, s.right, float(gt[ok].max()), fill=False)
+            matched = np.isfinite(raw)
+            masks = {"matched": ok & matched, "holes": ok & ~matched, "all": ok}
+            share.append(float(masks["matched"].sum() / ok.sum()))
+            preds = {"SGBM": fill_holes(np.nan_to_num(raw, nan=0.0))}
+            preds.update({n: full_prediction(m, s.left, s.right, "cpu").numpy()[0] for n, m in models.items()})
+            for name, d in preds.items():
+                err = np.abs(d - gt)
+                for r, m in masks.items():
+                    e = err[m]
+                    per[name][r].append((float(e.mean()), float((e > 2).mean() * 100)) if e.size else (np.nan, np.nan))
+        table = {name: {r: {"epe": float(np.nanmean([v[0] for v in vals])),
+                            "bad2": float(np.nanmean([v[1] for v in vals]))} for r, vals in regs.items()}
+                 for name, regs in per.items()}
+        result["scales"][str(scale)] = {"matched_share": float(np.mean(share)), "table": table}
+        print(f"\nscale {scale}: SGBM matched {100 * np.mean(share):.0f} % of the GT pixels "
+              "(EPE px / bad-2 %)")
+        print("| model | SGBM-matched pixels | SGBM's holes | all |\n|---|---|---|---|")
+        for name, regs in table.items():
+            print(f"| {name} | " + " | ".join(f"{regs[r]['epe']:.2f} / {regs[r]['bad2']:.1f}" for r in REGIONS) + " |")
+    result["minutes"] = (time.time() - t0) / 60
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
