@@ -50,6 +50,8 @@ def main(argv=None) -> int:
         label, _, ckpt = item.partition("=")
         if not ckpt:
             p.error(f"--model takes LABEL=CHECKPOINT, got {item!r}")
+        if label in models or label == "SGBM":
+            p.error(f"--model: the label {label!r} is used twice (or is SGBM's); give each model its own")
         models[label] = load_checkpoint(ckpt)
     result = {"commit": commit, "date": time.strftime("%Y-%m-%d"), "split": args.split,
               "models": dict(m.partition("=")[::2] for m in args.model), "command": "python " + " ".join(sys.argv),
