@@ -254,6 +254,15 @@ def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better
     assert [r["step"] for r in log if "select_score" in r] == [0, 2, 4, 6]  # 0.5 0.4 0.45 0.41: stop
     assert [(r["step"], r["best_step"]) for r in log if r.get("stopped_early")] == [(6, 2)]
     assert json.loads((out / "best_student.json").read_text())["step"] == 2
+    # benchmarks/stopping_replay.py, which replays the rule on recorded curves, decides the same
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "stopping_replay", Path(__file__).parents[1] / "benchmarks" / "stopping_replay.py")
+    replay = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(replay)
+    points = [(st_, sc, 0.0) for st_, sc in zip(range(0, 13, 2), [0.5, 0.4, 0.45, 0.41, 0.3, 0.2, 0.1])]
+    assert replay.replay(points, 2) == (6, 2) and replay.replay(points, 0) == (12, 12)
     assert torch.load(out / "trainer_state.pt", weights_only=True)["step"] == 6
     assert read_checkpoint_metadata(paths["student"])["step"] == 6  # the last student is saved
     selftrain(config.replace(cfg, {"stop_patience": 0}), out, resume=True, progress=False, tensorboard=False)
