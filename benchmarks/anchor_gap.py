@@ -39,6 +39,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
+    from cststereo import metrics as M
     from cststereo.baselines import fill_holes, sgbm_views
     from cststereo.data.registry import build_dataset
     from cststereo.engine.selftrain import full_prediction
@@ -61,7 +62,7 @@ def main(argv=None) -> int:
         share = []
         for s in build_dataset("folder", root=args.root, split=args.split, scale=scale):
             gt = s.disp[0].numpy()
-            ok = np.isfinite(gt) & (s.valid[0].numpy() > 0 if s.valid is not None else True)
+            ok = M.metric_mask(gt, s.valid[0].numpy() if s.valid is not None else None)
             raw = sgbm_views(s.left, s.right, float(gt[ok].max()), fill=False)
             matched = np.isfinite(raw)
             masks = {"matched": ok & matched, "holes": ok & ~matched, "all": ok}
@@ -69,10 +70,9 @@ def main(argv=None) -> int:
             preds = {"SGBM": fill_holes(np.nan_to_num(raw, nan=0.0))}
             preds.update({n: full_prediction(m, s.left, s.right, "cpu").numpy()[0] for n, m in models.items()})
             for name, d in preds.items():
-                err = np.abs(d - gt)
                 for r, m in masks.items():
-                    e = err[m]
-                    per[name][r].append((float(e.mean()), float((e > 2).mean() * 100)) if e.size else (np.nan, np.nan))
+                    got = M.disparity_metrics(d, gt, m)  # NaN on an empty region
+                    per[name][r].append((got["epe"], got["bad2"]))
         table = {name: {r: {"epe": float(np.nanmean([v[0] for v in vals])),
                             "bad2": float(np.nanmean([v[1] for v in vals]))} for r, vals in regs.items()}
                  for name, regs in per.items()}
