@@ -177,9 +177,9 @@ def _with_scale(datasets, scale: float) -> list[dict]:
     return out
 
 
-def recommendation(out, cfg, step: int | None = None) -> str:
-    """One line naming the checkpoint of ``out`` to use next, and why (``step``: where the run
-    ended, if not at cfg.steps)."""
+def recommendation(out, cfg, end_step: int | None = None) -> str:
+    """One line naming the checkpoint of ``out`` to use next, and why (``end_step``: where the
+    run ended, if not at cfg.steps)."""
     import json
     from pathlib import Path
 
@@ -187,7 +187,7 @@ def recommendation(out, cfg, step: int | None = None) -> str:
 
     out = Path(out)
     every = parse_every(cfg.ema_every)
-    last = cfg.steps if step is None else step
+    last = cfg.steps if end_step is None else end_step
     n_updates = 0 if every is None else last // every
     moved = 1 - cfg.ema_decay ** n_updates
     teacher = ("the teacher never moved (it is the --init model)" if n_updates == 0 else
