@@ -237,10 +237,8 @@ def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better
     from cststereo.engine import selftrain as st
 
     scripted = iter([0.5, 0.4, 0.45, 0.41, 0.3, 0.2, 0.1])
-    calls = []
 
     def fake_score(self, model, metrics):
-        calls.append(1)
         return {"select_score": next(scripted)}
 
     monkeypatch.setattr(st._Selector, "score", fake_score)
