@@ -134,7 +134,7 @@ def keep_threads():
     torch.set_num_threads(n)
 
 
-def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_threads):
+def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_threads, few_held_out_scenes):
     import cststereo.engine.demo as demo_engine
 
     real_run_demo = demo_engine.run_demo

@@ -136,7 +136,7 @@ def test_shipped_real_scenes_match_the_source_folder():
         assert float((a.disp[0][m] - b.disp[0][m]).abs().max()) <= 1 / 256  # 16-bit PNG quantisation
 
 
-def test_demo_on_user_pairs_with_and_without_gt(tmp_path):
+def test_demo_on_user_pairs_with_and_without_gt(tmp_path, few_held_out_scenes):
     from cststereo.cli import main
     from cststereo.data.synthetic import write_dataset
 
