@@ -461,6 +461,7 @@ class _Selector:
         if resume and self.info_path.exists():
             self.best.update(json.loads(self.info_path.read_text()))
         self.images: list[tuple[Any, list[int]]] = []
+        self._anchors: dict[int, dict[str, torch.Tensor]] = {}  # dataset index -> its images' anchors
         # with anchors the selection scores against the training's own anchors of its images (the
         # labeller computes each once, its range from the start model, so a resume gets the same)
         use = cfg.select == "unsupervised" and cfg.select_anchors and labeller is not None and labeller.anchor != "none"
@@ -486,14 +487,16 @@ class _Selector:
 
     def _anchors_of(self, j: int, ds, idx: list[int]) -> dict[str, torch.Tensor] | None:
         """The training's anchors of the selection images of unlabelled dataset ``j`` (None
-        without anchors)."""
+        without anchors); read once, so later checks load no image only to look them up."""
         if self.labeller is None:
             return None
-        anchors = {}
-        for i in idx:
-            sample = ds[i]
-            anchors[sample.name or str(i)] = self.labeller.anchor_for(("u", j, i), sample.left, sample.right)
-        return anchors
+        if j not in self._anchors:
+            anchors = {}
+            for i in idx:
+                sample = ds[i]
+                anchors[sample.name or str(i)] = self.labeller.anchor_for(("u", j, i), sample.left, sample.right)
+            self._anchors[j] = anchors
+        return self._anchors[j]
 
     def score(self, model, metrics: dict[str, Any]) -> dict[str, Any]:
         """The selection metrics of ``model`` (``select_score``: lower is better)."""
