@@ -131,6 +131,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
         select_every=args.check_every, batch_size=args.batch_size, crop=tuple(args.crop), steps=args.steps,
         lr=args.lr, ema_every=args.ema_every, ema_decay=args.ema_decay, seed=seed,
         save_every=args.check_every, log_every=10)
+    overrides = {**overrides, **args.overrides}  # --set applies to every run, after the row's own
     cfg = replace(cfg, overrides) if overrides else cfg
     t0 = time.time()
     paths = selftrain(cfg, out, progress=False, tensorboard=False)
@@ -176,8 +177,9 @@ def write_report(path: Path, result: dict) -> None:
         f"{' and '.join(str(x) for x in np.atleast_1d(result['train_scale']))} (labels never read), K = {result['ema_every']}, "
         f"lambda = {result['ema_decay']}, lr {result['lr']}, "
         f"{result['source_per_batch']} labelled synthetic `{result['source_preset']}` pair(s) per batch; "
-        f"student chosen by the label-free criterion every {result['check_every']} steps. "
-        f"Seeds: {result['seeds']}.",
+        f"student chosen by the label-free criterion every {result['check_every']} steps"
+        + "".join(f", {k}={v}" for k, v in result.get("overrides", {}).items()) +
+        f". Seeds: {result['seeds']}.",
         "",
         "Evaluated on the `test` split (7 scenes of scene families absent from `train`); mean over "
         "scenes of per-scene EPE and bad-2 over all GT pixels; 'stored' = the files' size (disparity "
@@ -263,6 +265,9 @@ def main() -> None:
                          "four), anchored, anchored_transductive, oracle")
     ap.add_argument("--no-confidence", dest="confidence", action="store_false",
                     help="skip the per-scene ranking quality of the weight maps (all scenes, both sizes)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="SelfTrainConfig override for every self-training run (e.g. "
+                         "strong_augment=false); recorded in the report")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="runs/real_adaptation", help="directory for the runs")
     ap.add_argument("--out", default="docs/real_adaptation.md")
@@ -272,7 +277,17 @@ def main() -> None:
     if unknown:
         ap.error(f"unknown row(s) {', '.join(unknown)}; choose from {', '.join(ROWS)}")
     torch.set_num_threads(args.threads)
+    from cststereo.config import parse_overrides
     from cststereo.errors import ConfigError
+
+    from cststereo.config import replace
+    from cststereo.engine.selftrain import SelfTrainConfig
+
+    try:  # an unknown key or a bad value stops here, not after the first minutes of evaluation
+        args.overrides = parse_overrides(args.set)
+        replace(SelfTrainConfig(), args.overrides)
+    except ConfigError as exc:
+        ap.error(str(exc))
     from cststereo.models import load_checkpoint
 
     t0, commit = time.time(), git_commit()  # the code the run starts with, not a later commit
@@ -331,7 +346,7 @@ def main() -> None:
         "crop": list(args.crop), "train_scale": args.train_scale, "ema_every": args.ema_every,
         "ema_decay": args.ema_decay, "lr": args.lr, "check_every": args.check_every, "seeds": args.seeds,
         "source_per_batch": args.source_per_batch, "source_preset": args.source_preset, "notes": notes,
-        "confidence": confidence,
+        "overrides": args.overrides, "confidence": confidence,
     }
     Path(args.json).write_text(json.dumps(result, indent=1, default=float))
     write_report(Path(args.out), result)
