@@ -118,7 +118,8 @@ def make_inputs(batch: int, h: int, w: int):
 
 
 def step(which: str, model: nn.Module, phase: str, left, right, target, iters: int) -> None:
-    """One forward (or forward + backward) of ``model`` (``which`` = ours | ours_all_iters | theirs)."""
+    """One forward (or forward + backward) of ``model`` (``which`` = ours | ours_all_iters |
+    ours_eager | theirs)."""
     if phase == "forward":
         model.eval()
         with torch.no_grad():
@@ -221,13 +222,23 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             step("ours", run_ours, phase, *ours_inputs, opts.iters)
             print(f"{phase:8s} torch.compile: first call (compile + run) {time.perf_counter() - t0:.1f} s wall")
+            if phase == "forward":
+                with torch.no_grad():
+                    a = run_ours(*ours_inputs[:2], iters=opts.iters, upsample_iters=1).disp
+                    b = ours(*ours_inputs[:2], iters=opts.iters, upsample_iters=1).disp
+                print(f"compiled vs eager: max |disp difference| = {float((a - b).abs().max()):.2e} px")
         models = {"ours": run_ours, "theirs": theirs}
         if phase == "forward":
             models["ours_all_iters"] = run_ours
+        if opts.compile:  # the eager model in the same interleaved run: what compiling buys
+            models["ours_eager"] = ours
         times = time_interleaved(models, phase, (inputs, ours_inputs), opts.iters, opts.reps)
         med = {k: statistics.median(v) for k, v in times.items()}
         mem = None if opts.no_memory else {k: peak_memory(opts, k, phase) for k in ("ours", "theirs")}
         line = ours_theirs_line(f"{phase:8s}", med, mem)
+        if opts.compile:
+            line += (f"  (ours eager {med['ours_eager']:.3f} s, ratio to theirs "
+                     f"{med['ours_eager'] / med['theirs']:.3f}; compiled / eager {med['ours'] / med['ours_eager']:.3f})")
         print(line, flush=True)
     return 0
 
