@@ -100,3 +100,40 @@ def test_help_documents_the_negative_rule_and_the_colour_range(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "Negative disparities" in text and "are written as 0 in the PFM, PNG and KITTI outputs" in text
     assert "not per image" in text and "HxW" in text
+
+
+def test_compile_option_predicts_through_the_compiled_model(pairs, capsys, monkeypatch):
+    """--compile hands the model to torch.compile (one graph per size) and predicts through what it
+    returns; the real compile (minutes on a CPU) is measured in benchmarks/raft_speed.py and
+    docs/speed.md, so here torch.compile is a stand-in that records its use."""
+    import torch
+
+    calls, kwargs = [], {}
+
+    class Compiled(torch.nn.Module):  # like torch.compile's wrapper: a module, attributes passed on
+        def __init__(self, model):
+            super().__init__()
+            self.inner = model
+
+        def forward(self, *args, **kw):
+            calls.append(tuple(args[0].shape))
+            return self.inner(*args, **kw)
+
+        def __getattr__(self, name):
+            try:
+                return super().__getattr__(name)
+            except AttributeError:
+                return getattr(self.inner, name)
+
+    def fake_compile(model, **kw):
+        kwargs.update(kw)
+        return Compiled(model)
+
+    assert _predict(pairs, pairs / "eager") == 0
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    assert _predict(pairs, pairs / "compiled", "--compile") == 0
+    assert kwargs == {"dynamic": False} and len(calls) == 2  # one forward per pair, all compiled
+    assert "--compile: the first pair" in capsys.readouterr().err
+    for n in ("000000", "000001"):
+        np.testing.assert_array_equal(io.read_pfm(pairs / "compiled" / f"{n}.pfm"),
+                                      io.read_pfm(pairs / "eager" / f"{n}.pfm"))

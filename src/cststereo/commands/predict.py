@@ -73,6 +73,11 @@ def add_arguments(p) -> None:
                    help="skip pairs that cannot be read (damaged file, different sizes, too small ...): each "
                         "is named on stderr and counted; without it the first bad pair is an error and "
                         "nothing is written")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the model (opt-in): the first pair of each new size pays the "
+                        "compile (about 2 min for raft_stereo_tiny on a CPU, seconds once inductor's disk "
+                        "cache holds it), later pairs run faster (measured 0.67x the eager forward time, "
+                        "docs/speed.md); for folders of many pairs of one size")
     add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
                      "train_scale of a self-trained checkpoint, said when used, else 1)")
     g = p.add_argument_group("depth and point clouds (see 'Depth' above)")
@@ -145,6 +150,10 @@ def run(args) -> int:
         set_corr(model, args.corr)
     if not (args.confidence or args.ply or args.min_confidence is not None) and hasattr(model, "keep_iters"):
         model.keep_iters = False  # nothing needs every iteration: upsample only the last one
+    if args.compile:
+        model = torch.compile(model, dynamic=False)  # one graph per size: the dynamic-shape path failed in inductor (torch 2.13, CPU)
+        print("cststereo predict: --compile: the first pair (and each new size) includes the compile time",
+              file=sys.stderr)
     facts = checkpoint_facts(args.checkpoint)
     if args.scale is not None:
         scale = args.scale
