@@ -237,8 +237,9 @@ def main(argv: list[str] | None = None) -> int:
         mem = None if opts.no_memory else {k: peak_memory(opts, k, phase) for k in ("ours", "theirs")}
         line = ours_theirs_line(f"{phase:8s}", med, mem)
         if opts.compile:
-            line += (f"  (ours eager {med['ours_eager']:.3f} s, ratio to theirs "
-                     f"{med['ours_eager'] / med['theirs']:.3f}; compiled / eager {med['ours'] / med['ours_eager']:.3f})")
+            eager = med["ours_eager"]
+            line += (f"  (ours eager {eager:.3f} s, ratio to theirs {eager / med['theirs']:.3f}; "
+                     f"compiled / eager {med['ours'] / eager:.3f})")
         print(line, flush=True)
     return 0
 

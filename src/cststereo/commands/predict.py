@@ -151,7 +151,8 @@ def run(args) -> int:
     if not (args.confidence or args.ply or args.min_confidence is not None) and hasattr(model, "keep_iters"):
         model.keep_iters = False  # nothing needs every iteration: upsample only the last one
     if args.compile:
-        model = torch.compile(model, dynamic=False)  # one graph per size: the dynamic-shape path failed in inductor (torch 2.13, CPU)
+        # one graph per size: the dynamic-shape path failed in inductor (torch 2.13, CPU; docs/speed.md)
+        model = torch.compile(model, dynamic=False)
         print("cststereo predict: --compile: the first pair (and each new size) includes the compile time",
               file=sys.stderr)
     facts = checkpoint_facts(args.checkpoint)
