@@ -8,6 +8,21 @@ import time
 from pathlib import Path
 
 
+def selftrain_overrides(parser, items: list[str]) -> dict:
+    """``--set KEY=VALUE`` items as SelfTrainConfig overrides, checked now (an unknown key or a bad
+    value is a parser error before any work, not after the first minutes of evaluation)."""
+    from cststereo.config import parse_overrides, replace
+    from cststereo.engine.selftrain import SelfTrainConfig
+    from cststereo.errors import ConfigError
+
+    try:
+        overrides = parse_overrides(items)
+        replace(SelfTrainConfig(), overrides)
+    except ConfigError as exc:
+        parser.error(str(exc))
+    return overrides
+
+
 def git_commit() -> str:
     """The short commit of the checkout the benchmark runs from ("unknown" outside git)."""
     try:

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from _common import git_commit
+from _common import git_commit, selftrain_overrides
 
 SIZES = (("stored", 1.0), ("half", 0.5))
 MODES = (("none", "ST, no filter", {"filters.mode": "none"}), ("hard", "ST, hard filter", {"filters.mode": "hard"}),
@@ -276,18 +276,9 @@ def main() -> None:
     unknown = [r.strip() for r in args.rows.split(",") if r.strip() and r.strip() not in ROWS]
     if unknown:
         ap.error(f"unknown row(s) {', '.join(unknown)}; choose from {', '.join(ROWS)}")
+    args.overrides = selftrain_overrides(ap, args.set)
     torch.set_num_threads(args.threads)
-    from cststereo.config import parse_overrides
     from cststereo.errors import ConfigError
-
-    from cststereo.config import replace
-    from cststereo.engine.selftrain import SelfTrainConfig
-
-    try:  # an unknown key or a bad value stops here, not after the first minutes of evaluation
-        args.overrides = parse_overrides(args.set)
-        replace(SelfTrainConfig(), args.overrides)
-    except ConfigError as exc:
-        ap.error(str(exc))
     from cststereo.models import load_checkpoint
 
     t0, commit = time.time(), git_commit()  # the code the run starts with, not a later commit

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from _common import git_commit
+from _common import git_commit, selftrain_overrides
 
 SIZES = (("half", 0.5), ("stored", 1.0))
 
@@ -85,9 +85,10 @@ def main(argv=None) -> int:
     p.add_argument("--work", default="runs/real_recipe")
     p.add_argument("--json", default="docs/real_recipe.json")
     args = p.parse_args(argv)
+    overrides = selftrain_overrides(p, args.set)
     torch.set_num_threads(args.threads)
 
-    from cststereo.config import parse_overrides, replace
+    from cststereo.config import replace
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
     from cststereo.models import load_checkpoint
 
@@ -97,7 +98,6 @@ def main(argv=None) -> int:
     if "pretrained" not in res:
         res["pretrained"] = score(load_checkpoint(args.init), args.root)
         print("pretrained", json.dumps(res["pretrained"]), flush=True)
-    overrides = parse_overrides(args.set)
     suffix = "".join(f" {k}={v}" for k, v in overrides.items())
     for variant, over in variants(args.root).items():
         if args.only and variant not in args.only:
