@@ -76,7 +76,7 @@ def add_arguments(p) -> None:
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the model (opt-in): the first pair of each new size pays the "
                         "compile (about 2 min for raft_stereo_tiny on a CPU, seconds once inductor's disk "
-                        "cache holds it), later pairs run faster (measured 0.67x the eager forward time, "
+                        "cache holds it), later pairs run faster (measured 0.70x the eager time per pair, "
                         "docs/speed.md); for folders of many pairs of one size")
     add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
                      "train_scale of a self-trained checkpoint, said when used, else 1)")
