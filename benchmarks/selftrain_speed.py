@@ -6,7 +6,9 @@ pre-rendered into memory so data generation is not timed for either. The CST ste
 the teacher (three scales + iterations) on the full unlabelled image; with the cache on the
 teacher's maps are reused until the next EMA update (every K steps). A fourth row runs the
 teacher on the student's crops instead (``teacher_input="crop"``, the paper's Algorithm 1),
-where no cache is possible.
+where no cache is possible. ``--compile-teacher`` adds that row again with the teacher compiled
+(``compile_teacher=True``: torch.compile, one graph per teacher scale; its first-call compile time
+is printed and not timed); the crops' sizes never change, so the compile is paid once.
 
     python benchmarks/selftrain_speed.py --threads 2 --reps 6
 Targets: CST / supervised <= 2.5 with the cache off, <= 1.3 with it on (<= 64 images, issue 4),
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -76,7 +79,8 @@ def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[
     teacher = EMATeacher(model, decay=0.99, every=ema_every)
     pool = StepBatches([unlabelled], [1.0], batch_size=batch, transform=None, seed=0, total_steps=steps)
     kinds = {"cst_cache_off": dict(cache=False), "cst_cache_on": dict(cache=True),
-             "cst_crop_teacher": dict(teacher_input="crop")}
+             "cst_crop_teacher": dict(teacher_input="crop"),
+             "cst_crop_teacher_compiled": dict(teacher_input="crop", compile_teacher=True)}
     for name in variants:
         cfg = SelfTrainConfig(init="-", crop=crop, batch_size=batch, ema_every=ema_every,
                               filters=filters or FilterConfig(), **kinds[name])
@@ -94,6 +98,8 @@ def main() -> None:
     ap.add_argument("--image", default="128x256", help="size of the unlabelled images")
     ap.add_argument("--images", type=int, default=16, help="number of unlabelled images (<= 64 for the target)")
     ap.add_argument("--ema-every", type=int, default=100)
+    ap.add_argument("--compile-teacher", action="store_true",
+                    help="also time the crop-teacher step with the teacher torch.compile'd (compile_teacher=True)")
     ap.add_argument("--teacher-iters", type=int, default=None,
                     help="filters.iters of the teacher (an option that changes the labels; default: eval_iters)")
     add_clock_argument(ap)
@@ -104,8 +110,10 @@ def main() -> None:
     size = tuple(int(v) for v in args.image.split("x"))
     from cststereo.selftrain.teacher import FilterConfig
 
+    variants = ("cst_cache_off", "cst_cache_on", "cst_crop_teacher")
+    variants += ("cst_crop_teacher_compiled",) if args.compile_teacher else ()
     fns, opt, unlabelled = build_steps(args.model, args.batch, crop, size, args.images, args.ema_every,
-                                       filters=FilterConfig(iters=args.teacher_iters))
+                                       variants=variants, filters=FilterConfig(iters=args.teacher_iters))
 
     def one(fn, step):
         return timed_step(fn, step, opt)
@@ -115,7 +123,21 @@ def main() -> None:
     times = {k: [] for k in fns}
     step = 0
     for k, fn in fns.items():
+        t0 = time.perf_counter()
         one(fn, step)
+        if k.endswith("_compiled"):
+            print(f"  {k}: first step (torch.compile + run) {time.perf_counter() - t0:.1f} s wall", flush=True)
+    if "cst_crop_teacher_compiled" in fns:  # same labels? one batch of crops through both teachers
+        from cststereo.selftrain.teacher import teacher_pass
+
+        ch, cw = crop
+        first = range(min(args.batch, len(unlabelled)))
+        views = [torch.stack([getattr(unlabelled[i], v)[..., :ch, :cw] for i in first]) for v in ("left", "right")]
+        cfg = fns["cst_crop_teacher"].cfg.filters
+        a = teacher_pass(fns["cst_crop_teacher"].labeller.model, *views, cfg)
+        b = teacher_pass(fns["cst_crop_teacher_compiled"].labeller.model, *views, cfg)
+        print("  compiled vs eager teacher, max |difference|: " + ", ".join(
+            f"{k} {float((getattr(a, k) - getattr(b, k)).abs().max()):.1e}" for k in ("disp", "weight", "w_soft")))
     labeller = fns["cst_cache_on"].labeller
     t0 = now()
     for i in range(len(unlabelled)):  # fill the cache: the cost paid once per image per teacher version
@@ -136,6 +158,10 @@ def main() -> None:
     print(f"  ratio cst(cache on)  / supervised = {med['cst_cache_on'] / med['supervised']:.2f}  (target <= 1.3)")
     print(f"  ratio cst(teacher on the crops, no cache possible) / supervised = "
           f"{med['cst_crop_teacher'] / med['supervised']:.2f}  (target <= 2.0, issue 12)")
+    if "cst_crop_teacher_compiled" in med:
+        print(f"  ratio cst(teacher on the crops, compiled) / supervised = "
+              f"{med['cst_crop_teacher_compiled'] / med['supervised']:.2f}  (compiled / eager teacher step "
+              f"{med['cst_crop_teacher_compiled'] / med['cst_crop_teacher']:.2f})")
     amortised = med["cst_cache_on"] + t_fill * len(unlabelled) / args.ema_every
     print(f"  teacher pass per full image (cache fill): {t_fill:.3f} s; cache hits/misses (fill included): {on.hits}/{on.misses}")
     print(f"  amortised cache-on step incl. refilling all {len(unlabelled)} images every K={args.ema_every} steps: "

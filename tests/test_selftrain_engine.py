@@ -22,9 +22,9 @@ def _cfg(init, **kw):
     return replace(base, kw) if kw else base
 
 
-def _losses(init, cache, steps=5, ema_every=2):
+def _losses(init, cache, steps=5, ema_every=2, **kw):
     torch.manual_seed(0)
-    cfg = _cfg(init, cache=cache, ema_every=ema_every)
+    cfg = _cfg(init, cache=cache, ema_every=ema_every, **kw)
     student = load_checkpoint(init)
     teacher = EMATeacher(student, decay=0.5, every=cfg.ema_every)
     pool = StepBatches([SYN.build(labels=False)], [1.0], batch_size=2, transform=None, seed=1, total_steps=steps)
@@ -47,6 +47,35 @@ def test_cache_gives_the_same_losses(init_ckpt):
     assert np.allclose(off, on, rtol=1e-6, atol=1e-7)
     assert lab_on.hits > 0 and lab_off.hits == 0
     assert lab_on.misses < lab_off.misses
+
+
+def test_compiled_teacher_gives_the_eager_losses(init_ckpt, monkeypatch):
+    """compile_teacher=True: the teacher passes go through torch.compile's wrapper (dynamic=False),
+    the upsampling shortcut still applies through it, and the losses match the eager teacher's,
+    also after EMA updates (in-place parameter updates must reach the compiled graph). The real
+    torch.compile runs, with dynamo's eager backend (inductor's code generation takes minutes on a
+    CPU; its speed and difference are measured in benchmarks/selftrain_speed.py --compile-teacher)."""
+    from cststereo.selftrain.teacher import _can_skip_upsampling
+
+    real, calls = torch.compile, []
+
+    def compile_eager(model, **kw):
+        calls.append(kw)
+        return real(model, backend="eager", **kw)
+
+    monkeypatch.setattr(torch, "compile", compile_eager)
+    torch._dynamo.reset()
+    try:
+        eager, _ = _losses(init_ckpt, cache=True, steps=4, teacher_input="crop", crop=(48, 80))
+        assert calls == []
+        compiled, lab = _losses(init_ckpt, cache=True, steps=4, teacher_input="crop", crop=(48, 80),
+                                compile_teacher=True)
+    finally:
+        torch._dynamo.reset()
+    assert calls == [{"dynamic": False}]
+    assert lab.model is not lab.teacher.module and _can_skip_upsampling(lab.model)
+    assert lab.teacher.version == 2  # two EMA updates happened within the compared steps
+    np.testing.assert_allclose(compiled, eager, rtol=1e-5, atol=1e-7)
 
 
 def test_frozen_teacher_never_changes_and_gets_no_grad(init_ckpt):

@@ -68,6 +68,10 @@ class SelfTrainConfig(OptimConfig):
     augment: StrongAugConfig = StrongAugConfig()
     cache: bool = True
     teacher_input: Literal["full", "crop"] = "full"
+    # torch.compile the teacher's forward (an opt-in speed option: same labels up to floating-point
+    # noise; one graph per input size and teacher scale, each compiled once, minutes on a CPU, so it
+    # pays with the teacher on the crops, whose sizes never change; docs/speed.md)
+    compile_teacher: bool = False
     normalize: Literal["pixels", "weights"] = "pixels"
     # models with an initial disparity (IGEV-Stereo / Selective-IGEV): weight of the same weighted
     # pseudo-label loss (smooth L1) on it, as the supervised recipe's init loss; 0 leaves it out
@@ -118,8 +122,11 @@ class PseudoLabeller:
     """Teacher pseudo-labels per full image, cached by (dataset, index, teacher version)."""
 
     def __init__(self, teacher: EMATeacher, cfg: FilterConfig, device: torch.device, cache: bool = True,
-                 anchor: str = "none", anchor_weight: float = 1.0):
+                 anchor: str = "none", anchor_weight: float = 1.0, compile: bool = False):
         self.teacher = teacher
+        # what the teacher passes call: the EMA module itself or its compiled wrapper (which reads
+        # the same parameters, so EMA updates in place reach it)
+        self.model = torch.compile(teacher.module, dynamic=False) if compile else teacher.module
         self.cfg = cfg
         self.device = device
         self.cache_enabled = cache
@@ -144,7 +151,7 @@ class PseudoLabeller:
             maps = self._cache[full_key]
         else:
             self.misses += 1
-            out = teacher_pass(self.teacher.module, left[None].to(self.device), right[None].to(self.device), self.cfg)
+            out = teacher_pass(self.model, left[None].to(self.device), right[None].to(self.device), self.cfg)
             maps = {k: getattr(out, k)[0].detach() for k in MAPS if getattr(out, k, None) is not None}
             if self.cache_enabled:
                 self._cache[full_key] = maps
@@ -246,7 +253,7 @@ class SelfTrainStep:
         self.student, self.teacher, self.cfg, self.device = student, teacher, cfg, device
         self.unlabelled, self.labelled = unlabelled, labelled
         self.labeller = PseudoLabeller(teacher, cfg.filters, device, cache=cfg.cache, anchor=cfg.anchor,
-                                       anchor_weight=cfg.anchor_weight)
+                                       anchor_weight=cfg.anchor_weight, compile=cfg.compile_teacher)
         self.iters = cfg.train_iters or unwrap(student).train_iters
         self.dist = dist
 
@@ -281,7 +288,7 @@ class SelfTrainStep:
 
     def _crop_teacher(self, left: torch.Tensor, right: torch.Tensor) -> list[dict[str, torch.Tensor]]:
         """teacher_input="crop": one batched teacher pass on the crops (the paper's Algorithm 1)."""
-        out = teacher_pass(self.teacher.module, left, right, self.cfg.filters)
+        out = teacher_pass(self.labeller.model, left, right, self.cfg.filters)
         return [{k: getattr(out, k)[b] for k in MAPS if getattr(out, k, None) is not None}
                 for b in range(left.shape[0])]
 

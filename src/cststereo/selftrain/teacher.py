@@ -188,7 +188,8 @@ WEIGHT_FLOOR = 1e-12
 
 
 def _can_skip_upsampling(model: nn.Module) -> bool:
-    return isinstance(model, StereoModel) and model.can_skip_upsampling
+    base = getattr(model, "_orig_mod", model)  # a torch.compile'd model: the module it wraps
+    return isinstance(base, StereoModel) and base.can_skip_upsampling
 
 
 def _run(model: nn.Module, left: torch.Tensor, right: torch.Tensor, iters: int | None,
