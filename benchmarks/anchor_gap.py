@@ -7,6 +7,9 @@ from the background side). Each model's full-image prediction and SGBM's filled 
 on the two regions and on all GT pixels (mean over scenes of EPE px and bad-2 %, like the
 benchmark's tables), at each ``--scale``. A model that matched SGBM on its matched pixels and kept
 its own prediction in the holes would score ``share * SGBM_matched + (1 - share) * model_holes``.
+With ``--fuse`` each model also gets a row "LABEL + SGBM": its prediction with SGBM's checked
+disparity put in where SGBM has one (``cststereo predict --fuse-sgbm``), SGBM searched from the
+model's own prediction as the self-training anchors are (no label read for it).
 
     python benchmarks/anchor_gap.py --root ../shared/data/real --split test \\
         --model pretrained=selective_igev_tiny-synth --model student=runs/x/best_student.safetensors
@@ -34,15 +37,17 @@ def main(argv=None) -> int:
     p.add_argument("--model", action="append", required=True, metavar="LABEL=CHECKPOINT",
                    help="a model to score (name or file); repeat for several")
     p.add_argument("--scale", type=float, nargs="+", default=[0.5, 1.0])
+    p.add_argument("--fuse", action="store_true",
+                   help="also score each model fused with SGBM (predict --fuse-sgbm), label-free range")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
     from cststereo import metrics as M
-    from cststereo.baselines import fill_holes, sgbm_views
+    from cststereo.baselines import fill_holes, fuse_sgbm, sgbm_views
     from cststereo.data.registry import build_dataset
-    from cststereo.engine.selftrain import full_prediction
+    from cststereo.engine.selftrain import anchor_range, full_prediction
     from cststereo.models import load_checkpoint
 
     commit, t0 = git_commit(), time.time()
@@ -58,7 +63,8 @@ def main(argv=None) -> int:
               "models": dict(m.partition("=")[::2] for m in args.model), "command": "python " + " ".join(sys.argv),
               "scales": {}}
     for scale in args.scale:
-        per = {name: {r: [] for r in REGIONS} for name in ("SGBM", *models)}
+        names = ["SGBM", *models] + ([f"{n} + SGBM" for n in models] if args.fuse else [])
+        per = {name: {r: [] for r in REGIONS} for name in names}
         share = []
         for s in build_dataset("folder", root=args.root, split=args.split, scale=scale):
             gt = s.disp[0].numpy()
@@ -68,7 +74,11 @@ def main(argv=None) -> int:
             masks = {"matched": ok & matched, "holes": ok & ~matched, "all": ok}
             share.append(float(masks["matched"].sum() / ok.sum()))
             preds = {"SGBM": fill_holes(np.nan_to_num(raw, nan=0.0))}
-            preds.update({n: full_prediction(m, s.left, s.right, "cpu").numpy()[0] for n, m in models.items()})
+            for n, m in models.items():
+                pred = full_prediction(m, s.left, s.right, "cpu")
+                preds[n] = pred.numpy()[0]
+                if args.fuse:
+                    preds[f"{n} + SGBM"] = fuse_sgbm(preds[n], s.left, s.right, anchor_range(pred))[0]
             for name, d in preds.items():
                 for r, m in masks.items():
                     got = M.disparity_metrics(d, gt, m)  # NaN on an empty region

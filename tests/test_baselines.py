@@ -49,3 +49,24 @@ def test_sgbm_errors(monkeypatch):
     assert not baselines.have_opencv()
     with pytest.raises(ConfigError, match="pip install opencv-python-headless"):
         baselines.sgbm_disparity(img, img, 8)
+
+
+@pytest.mark.skipif(not baselines.have_opencv(), reason="opencv-python-headless is not installed")
+def test_fuse_sgbm_takes_sgbm_where_it_checks_and_the_network_elsewhere():
+    import torch
+
+    from cststereo.data.synthetic import render_pair
+
+    p = render_pair("source", 128, 256, seed=11, degrade=False)
+    views = [torch.from_numpy(p[v]).permute(2, 0, 1).float() for v in ("left", "right")]
+    network = np.full(p["disp"].shape, 100.0, np.float32)  # a network that is wrong everywhere
+    fused, took = baselines.fuse_sgbm(network, *views, float(p["disp"].max()))
+    checked = baselines.sgbm_disparity(p["left"], p["right"], float(p["disp"].max()), fill=False)
+    np.testing.assert_array_equal(took, np.isfinite(checked))
+    np.testing.assert_array_equal(fused[took], checked[took])
+    np.testing.assert_array_equal(fused[~took], 100.0)
+    assert 0.5 < took.mean() < 1.0  # SGBM has holes (occlusions) that the network keeps
+    err = np.abs(fused - p["disp"])[p["nocc"] & took]
+    assert np.median(err) < 0.5
+    with pytest.raises(InputError, match="differ in size"):
+        baselines.fuse_sgbm(network[:-1], *views, 40.0)

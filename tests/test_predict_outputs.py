@@ -137,3 +137,38 @@ def test_compile_option_predicts_through_the_compiled_model(pairs, capsys, monke
     for n in ("000000", "000001"):
         np.testing.assert_array_equal(io.read_pfm(pairs / "compiled" / f"{n}.pfm"),
                                       io.read_pfm(pairs / "eager" / f"{n}.pfm"))
+
+
+@pytest.mark.skipif(not __import__("cststereo.baselines").baselines.have_opencv(),
+                    reason="opencv-python-headless is not installed")
+def test_fuse_sgbm_writes_sgbm_where_it_checks_and_the_network_elsewhere(pairs, capsys):
+    """--fuse-sgbm: the written disparity is the plain prediction with SGBM's left-right-checked
+    disparity put in where it has one, SGBM searched from the prediction (computed here from the
+    plain run's output and the views, independently of the command)."""
+    import torch
+
+    from cststereo.baselines import fuse_sgbm
+    from cststereo.engine.selftrain import anchor_range
+
+    assert _predict(pairs, pairs / "plain") == 0
+    capsys.readouterr()
+    assert _predict(pairs, pairs / "fused", "--fuse-sgbm") == 0
+    printed = capsys.readouterr().out
+    for name in ("000000", "000001"):
+        plain = io.read_pfm(pairs / "plain" / f"{name}.pfm")
+        views = [torch.from_numpy(io.read_image(pairs / "pairs" / v / f"{name}.png", dtype="float32")).permute(2, 0, 1)
+                 for v in ("left", "right")]
+        expect, took = fuse_sgbm(plain, *views, anchor_range(torch.from_numpy(plain)[None]))
+        got = io.read_pfm(pairs / "fused" / f"{name}.pfm")
+        assert 0.2 < took.mean() < 1.0 and not np.allclose(got, plain)
+        np.testing.assert_allclose(got, expect, atol=1e-4)
+        assert f"SGBM's disparity in {100 * took.mean():.0f} % (--fuse-sgbm)" in printed
+
+
+def test_fuse_sgbm_without_opencv_is_a_clear_error_before_any_output(pairs, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "cv2", None)  # as if OpenCV were not installed
+    assert _predict(pairs, pairs / "no_cv", "--fuse-sgbm") != 0
+    assert "--fuse-sgbm needs OpenCV: pip install opencv-python-headless" in capsys.readouterr().err
+    assert not (pairs / "no_cv").exists()

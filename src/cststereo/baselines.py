@@ -106,6 +106,19 @@ def sgbm_views(left, right, max_disp: float, *, fill: bool = True) -> np.ndarray
     return sgbm_disparity(to_u8(left), to_u8(right), max_disp, fill=fill)
 
 
+def fuse_sgbm(disp: np.ndarray, left, right, max_disp: float) -> tuple[np.ndarray, np.ndarray]:
+    """A network's disparity ``disp`` (H,W px) with SGBM's left-right-checked disparity of the
+    views (3,H,W tensors, 0..255) put in wherever SGBM has one, searched up to ``max_disp`` (give
+    it from the network's prediction, e.g. :func:`cststereo.engine.selftrain.anchor_range`, so no
+    label is read). Returns (fused H,W float32, H,W bool: where SGBM's value was taken)."""
+    disp = np.asarray(disp, np.float32)
+    if disp.shape != tuple(left.shape[-2:]):
+        raise InputError(f"fuse_sgbm: disparity {disp.shape} and views {tuple(left.shape[-2:])} differ in size")
+    checked = sgbm_views(left, right, max_disp, fill=False)
+    took = np.isfinite(checked)
+    return np.where(took, checked, disp).astype(np.float32), took
+
+
 def evaluate_sgbm(dataset) -> dict:
     """SGBM on every labelled sample of ``dataset`` (each given its own GT range), scored like
     ``cststereo evaluate --benchmark plain``: ``{"aggregate": mean over images of the per-image

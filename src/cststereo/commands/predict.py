@@ -78,6 +78,11 @@ def add_arguments(p) -> None:
                         "compile (about 2 min for raft_stereo_tiny on a CPU, seconds once inductor's disk "
                         "cache holds it), later pairs run faster (measured 0.70x the eager time per pair, "
                         "docs/speed.md); for folders of many pairs of one size")
+    p.add_argument("--fuse-sgbm", action="store_true",
+                   help="replace the network's disparity by OpenCV SGBM's wherever SGBM's left-right check "
+                        "passes (searched up to 1.25x the network's 99th percentile; no label read), "
+                        "keeping the network's elsewhere: a hybrid, not the paper's (measured in "
+                        "docs/anchors.md); needs opencv-python-headless; confidence maps stay the network's")
     add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
                      "train_scale of a self-trained checkpoint, said when used, else 1)")
     g = p.add_argument_group("depth and point clouds (see 'Depth' above)")
@@ -141,6 +146,10 @@ def run(args) -> int:
     from cststereo.errors import ConfigError, CSTStereoError, InputError
 
     setup_runtime(args)
+    if args.fuse_sgbm:
+        from cststereo.baselines import require_opencv
+
+        require_opencv("--fuse-sgbm")
     if args.vmax is not None and not args.vmax > 0:
         raise ConfigError(f"--vmax must be > 0 (px), got {args.vmax:g}")
     pairs = _pairs(args.left, args.right)
@@ -190,6 +199,10 @@ def run(args) -> int:
                 continue
             times.append(time.perf_counter() - t0)
             disp = res.disp[0, 0].float().cpu().numpy()
+            fused = ""
+            if args.fuse_sgbm:
+                disp, took = _fuse(disp, left, right, res.disp[0])
+                fused = f", SGBM's disparity in {100 * took.mean():.0f} % (--fuse-sgbm)"
             if rng is not None:
                 work = res.aux.get("disp_work", res.disp)
                 n_beyond += int((work > rng[1]).sum())
@@ -215,7 +228,7 @@ def run(args) -> int:
             H, W = disp.shape
             at = "" if scale == 1 else f", network at {fmt_size(*working_size(H, W, scale))} (--scale {scale:g})"
             neg = f" ({n_neg} negative pixels written as 0)" if n_neg else ""
-            print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}, {times[-1]:.2f} s")
+            print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}{fused}, {times[-1]:.2f} s")
             if calib_of is not None:
                 written += [out / f"{name}_depth.pfm", out / f"{name}_depth_mm.png", out / f"{name}.ply"]
                 _write_depth(args, calib_of(lpath, H, W), disp, conf, left, out, name)
@@ -269,6 +282,15 @@ def _predict(model, left, right, iters, scale):
         H, W = left.shape[-2:]
         raise InputError(f"out of memory predicting a {H}x{W} (HxW) pair ({text.splitlines()[0] if text else exc!r}); "
                          "try --corr alt (memory grows with H*W, not H*W*W) or a smaller --scale") from None
+
+
+def _fuse(disp, left, right, pred):
+    """--fuse-sgbm: ``disp`` (H,W) with SGBM's checked disparity of the 1,3,H,W views where it
+    has one, searched from the prediction ``pred`` (1,H,W) as the self-training anchors are."""
+    from cststereo.baselines import fuse_sgbm
+    from cststereo.engine.selftrain import anchor_range
+
+    return fuse_sgbm(disp, left[0], right[0], anchor_range(pred))
 
 
 def _remove(paths, folder) -> None:
