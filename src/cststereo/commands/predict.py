@@ -20,6 +20,10 @@ disparities in input pixels. Without --scale a self-trained checkpoint's train_s
 (a line says so), else 1. A warning gives the share of pixels whose disparity (at the
 network's working scale) lies above the range the model was trained on, where known.
 
+--fuse-sgbm (needs opencv-python-headless) keeps OpenCV SGBM's disparity wherever its left-right
+check passes and the network's elsewhere: on real scenes SGBM is the more accurate where it
+matches and the self-trained students are in its holes (docs/anchors.md).
+
 --left/--right take a file each, a folder each or quoted globs; pairs are matched by name: the
 same file stem, or stems that differ only in _L/_R, left/right, im0/im1 or view1/view5.
 A pair that cannot be read (damaged file, sizes that differ) is an error and the outputs of
