@@ -43,6 +43,41 @@ def test_evaluate_folder_writes_consistent_json(setup, capsys):
     assert "epe" in capsys.readouterr().out
 
 
+@pytest.mark.skipif(not __import__("cststereo.baselines").baselines.have_opencv(),
+                    reason="opencv-python-headless is not installed")
+def test_evaluate_fuse_sgbm_scores_the_hybrid(setup, capsys):
+    """--fuse-sgbm scores the plain prediction with SGBM's checked disparity put in (recomputed
+    here from the plain run's saved predictions and the views); SGBM is searched from the
+    prediction, so it is the same hybrid as predict --fuse-sgbm."""
+    from cststereo.baselines import fuse_sgbm
+    from cststereo.engine.selftrain import anchor_range
+    from cststereo.metrics import disparity_metrics
+
+    root, ckpt = setup
+    res = {}
+    for tag, extra in (("plain", []), ("fused", ["--fuse-sgbm"])):
+        rc = main(["evaluate", "-c", str(ckpt), "--dataset", "folder", "--root", str(root / "pairs"), "--iters", "3",
+                   "--out", str(root / f"eval_{tag}"), "--save-predictions", "--no-progress", *extra])
+        assert rc == 0
+        res[tag] = json.loads((root / f"eval_{tag}" / "metrics.json").read_text())
+    assert "--fuse-sgbm: SGBM's left-right-checked disparity in" in capsys.readouterr().out
+    shares = []
+    for row in res["fused"]["per_image"]:
+        name = row["name"]
+        plain = io.read_pfm(root / "eval_plain" / "predictions" / f"{name}.pfm")
+        views = [torch.from_numpy(io.read_image(root / "pairs" / v / f"{name}.png", dtype="float32")).permute(2, 0, 1)
+                 for v in ("left", "right")]
+        expect, took = fuse_sgbm(plain, *views, anchor_range(torch.from_numpy(plain)[None]))
+        np.testing.assert_allclose(io.read_pfm(root / "eval_fused" / "predictions" / f"{name}.pfm"), expect, atol=1e-5)
+        gt, valid = io.read_disparity(root / "pairs" / "disp" / f"{name}.pfm")
+        assert disparity_metrics(expect, gt, valid)["epe"] == pytest.approx(row["all"]["epe"], rel=1e-5)
+        assert row["sgbm_share"] == pytest.approx(took.mean())
+        shares.append(took.mean())
+    assert res["fused"]["sgbm_share"] == pytest.approx(np.mean(shares)) and 0.2 < np.mean(shares) < 1
+    # the untrained network is far off; SGBM's matched pixels pull the hybrid's error down
+    assert res["fused"]["tables"]["all"]["epe"] < 0.7 * res["plain"]["tables"]["all"]["epe"]
+
+
 def test_predict_pair_writes_pfm_png_kitti_and_confidence(setup):
     root, ckpt = setup
     out = root / "pred"

@@ -59,6 +59,9 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="folder for metrics.json and per-image predictions")
     p.add_argument("--save-predictions", action="store_true", help="write each prediction as PFM into --out")
     p.add_argument("--json", action="store_true", help="print the aggregate as JSON instead of a table")
+    p.add_argument("--fuse-sgbm", action="store_true",
+                   help="score the hybrid of predict --fuse-sgbm: OpenCV SGBM's disparity where its left-right "
+                        "check passes, the network's elsewhere (needs opencv-python-headless)")
     p.add_argument("--skip-bad", action="store_true",
                    help="leave out the samples that cannot be read (damaged files, sizes that differ ...): "
                         "each is named on stderr, the count goes into the output; without it the first "
@@ -100,6 +103,10 @@ def run(args) -> int:
             raise ConfigError(f"evaluate needs {flag} (or --submit / --check-submission)")
     if args.skip_bad:
         kwargs["skip_bad"] = True
+    if args.fuse_sgbm:
+        from cststereo.baselines import require_opencv
+
+        require_opencv("--fuse-sgbm")
     dataset = build_dataset(args.dataset, **kwargs)
     model = load_model(args)
     facts = checkpoint_facts(args.checkpoint)
@@ -112,7 +119,7 @@ def run(args) -> int:
     result = evaluate(model, dataset, iters=args.iters, benchmark=benchmark, max_disp=args.max_disp,
                       device=args.device, progress=not args.no_progress, limit=args.limit,
                       keep_predictions=args.save_predictions, scale=scale,
-                      max_trained_disp=None if rng is None else rng[1])
+                      max_trained_disp=None if rng is None else rng[1], fuse_sgbm=args.fuse_sgbm)
     if "beyond_range" in result:
         b = result["beyond_range"]
         msg = beyond_range_warning(b["pixels"], b["of"], rng, scale, "evaluate")
@@ -145,6 +152,9 @@ def run(args) -> int:
         print(f"{args.dataset}: {len(result['per_image'])} images{gone}, metric definition: {result['benchmark']}, "
               f"--scale {scale:g}, {result['seconds_per_image']:.2f} s/image")
         print(format_table(result["tables"]))
+        if args.fuse_sgbm:
+            print(f"--fuse-sgbm: SGBM's left-right-checked disparity in {100 * result['sgbm_share']:.1f} % of the "
+                  "pixels (mean over images), the network's elsewhere")
         print(f"units: {units}; averaging: {averaging.replace('_', ' ')} (mean of per-image values for "
               "'per image', all pixels pooled for 'pooled')")
     return 0

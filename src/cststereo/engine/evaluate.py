@@ -108,8 +108,11 @@ def _aggregate(name: str, rows: list[dict], benchmark: str | None) -> dict:
 def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: str | None = "auto",
              max_disp: float | None = None, device: torch.device | str = "cpu", progress: bool = True,
              limit: int | None = None, keep_predictions: bool = False, scale: float = 1.0,
-             max_trained_disp: float | None = None) -> dict[str, Any]:
+             max_trained_disp: float | None = None, fuse_sgbm: bool = False) -> dict[str, Any]:
     """Evaluate ``model`` on every labelled sample of ``dataset``.
+
+    ``fuse_sgbm``: score the hybrid of ``predict --fuse-sgbm`` (:func:`cststereo.baselines.fuse_sgbm`,
+    SGBM searched from the prediction, no label read; ``"sgbm_share"`` per image and in the result).
 
     ``scale``: the network sees each pair resized by ``scale`` and its prediction is scored at the
     dataset's size in the dataset's pixels (see :func:`predict`). ``max_trained_disp``: count the
@@ -148,8 +151,14 @@ def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: s
             n_beyond += int((work > max_trained_disp).sum())
             n_pixels += work.numel()
         pred = out.disp[0, 0].float().cpu().numpy()
-        scores = _score(sample, pred, chosen, max_disp)
         row = {"name": sample.name or str(i)}
+        if fuse_sgbm:
+            from cststereo.baselines import fuse_sgbm as fuse
+            from cststereo.engine.selftrain import anchor_range
+
+            pred, took = fuse(pred, sample.left, sample.right, anchor_range(out.disp[0]))
+            row["sgbm_share"] = float(took.mean())
+        scores = _score(sample, pred, chosen, max_disp)
         for mask_name, m in scores.items():
             tables.setdefault(mask_name, []).append(m)
             row[mask_name] = {k: v for k, v in m.items() if not isinstance(v, str)}
@@ -167,6 +176,8 @@ def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: s
         "seconds_per_image": elapsed / len(per_image),
         "scale": float(scale),
     }
+    if fuse_sgbm:
+        result["sgbm_share"] = float(np.mean([r["sgbm_share"] for r in per_image]))
     if max_trained_disp is not None:
         result["beyond_range"] = {"pixels": n_beyond, "of": n_pixels, "max_trained_disp": float(max_trained_disp)}
     if keep_predictions:
