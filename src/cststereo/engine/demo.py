@@ -205,7 +205,8 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
             f"{cfg.checkpoint}" if unchanged else
             f"selftrain/best_student.safetensors (the student of step {best['step']}, lowest label-free "
             "score on the unlabelled images); use it with `cststereo predict -c OUT/selftrain/"
-            "best_student.safetensors`")
+            "best_student.safetensors` (add `--fuse-sgbm` to take OpenCV SGBM's disparity where its "
+            "left-right check passes and the student's elsewhere, measured in docs/anchors.md)")
     result = {
         "before": before, "after": after, "after_teacher": after_teacher, "sgbm": sgbm,
         "sgbm_settings": sgbm_note, "per_scene_epe": per_scene, "confidence": confidence,
