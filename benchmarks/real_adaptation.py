@@ -175,10 +175,11 @@ def write_report(path: Path, result: dict) -> None:
         f"{result['batch_size']} crops of {result['crop'][0]}x{result['crop'][1]} from the unlabelled "
         f"`train` split (the `test` split for the transductive rows) at scale "
         f"{' and '.join(str(x) for x in np.atleast_1d(result['train_scale']))} (labels never read), K = {result['ema_every']}, "
-        f"lambda = {result['ema_decay']}, lr {result['lr']}, "
+        f"lambda = {result['ema_decay']}, lr {result.get('overrides', {}).get('lr', result['lr'])}, "
         f"{result['source_per_batch']} labelled synthetic `{result['source_preset']}` pair(s) per batch; "
         f"student chosen by the label-free criterion every {result['check_every']} steps"
-        + "".join(f", {k}={v}" for k, v in result.get("overrides", {}).items()) +
+        + ("; for every run (--set) " + ", ".join(f"{k}={v}" for k, v in result["overrides"].items())
+           if result.get("overrides") else "") +
         f". Seeds: {result['seeds']}.",
         "",
         "Evaluated on the `test` split (7 scenes of scene families absent from `train`); mean over "
