@@ -15,8 +15,8 @@ Every ablation of the paper is a config value (use --set):
   filters.scales=[1.5,1,0.75]        cache=true|false   teacher_input=full|crop
   cheaper teacher (options that change the labels, docs/method.md): filters.iters=8
   (fewer teacher iterations), filters.ipcf_res=low (IPCF from the low-resolution iterations);
-  an exact one: compile_teacher=true (torch.compile, minutes of compiling per teacher input size;
-  pays with teacher_input=crop, docs/speed.md)
+  one that changes them only by rounding: compile_teacher=true (torch.compile, minutes of
+  compiling per teacher input size; pays with teacher_input=crop, docs/speed.md)
   not in the paper: anchor=sgbm (OpenCV SGBM's checked disparities replace the pseudo-labels
   where SGBM has one, weight anchor_weight, with either teacher_input; the label-free selection
   also counts disagreement with them unless select_anchors=false; needs opencv-python-headless)
