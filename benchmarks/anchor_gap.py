@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     from cststereo import metrics as M
     from cststereo.baselines import fill_holes, fuse_sgbm, sgbm_views
     from cststereo.data.registry import build_dataset
-    from cststereo.engine.selftrain import anchor_range, full_prediction
+    from cststereo.engine.selftrain import full_prediction
     from cststereo.models import load_checkpoint
 
     commit, t0 = git_commit(), time.time()
@@ -75,10 +75,9 @@ def main(argv=None) -> int:
             share.append(float(masks["matched"].sum() / ok.sum()))
             preds = {"SGBM": fill_holes(np.nan_to_num(raw, nan=0.0))}
             for n, m in models.items():
-                pred = full_prediction(m, s.left, s.right, "cpu")
-                preds[n] = pred.numpy()[0]
+                preds[n] = full_prediction(m, s.left, s.right, "cpu").numpy()[0]
                 if args.fuse:
-                    preds[f"{n} + SGBM"] = fuse_sgbm(preds[n], s.left, s.right, anchor_range(pred))[0]
+                    preds[f"{n} + SGBM"] = fuse_sgbm(preds[n], s.left, s.right)[0]
             for name, d in preds.items():
                 for r, m in masks.items():
                     got = M.disparity_metrics(d, gt, m)  # NaN on an empty region

@@ -106,14 +106,26 @@ def sgbm_views(left, right, max_disp: float, *, fill: bool = True) -> np.ndarray
     return sgbm_disparity(to_u8(left), to_u8(right), max_disp, fill=fill)
 
 
-def fuse_sgbm(disp: np.ndarray, left, right, max_disp: float) -> tuple[np.ndarray, np.ndarray]:
+def range_from_prediction(pred) -> float:
+    """SGBM's search range from a model's prediction (tensor or array; no label read): 1.25x its
+    99th percentile, at least 16 px (:func:`sgbm_disparity` adds its own 10 % margin). The range
+    of the self-training anchors and of :func:`fuse_sgbm`."""
+    import torch
+
+    top = float(torch.quantile(torch.as_tensor(pred).detach().float().flatten().cpu(), 0.99))
+    return max(16.0, 1.25 * top)
+
+
+def fuse_sgbm(disp: np.ndarray, left, right, max_disp: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A network's disparity ``disp`` (H,W px) with SGBM's left-right-checked disparity of the
-    views (3,H,W tensors, 0..255) put in wherever SGBM has one, searched up to ``max_disp`` (give
-    it from the network's prediction, e.g. :func:`cststereo.engine.selftrain.anchor_range`, so no
-    label is read). Returns (fused H,W float32, H,W bool: where SGBM's value was taken)."""
+    views (3,H,W tensors, 0..255) put in wherever SGBM has one, searched up to ``max_disp``
+    (default: :func:`range_from_prediction` of ``disp``, so no label is read). Returns (fused H,W
+    float32, H,W bool: where SGBM's value was taken)."""
     disp = np.asarray(disp, np.float32)
     if disp.shape != tuple(left.shape[-2:]):
         raise InputError(f"fuse_sgbm: disparity {disp.shape} and views {tuple(left.shape[-2:])} differ in size")
+    if max_disp is None:
+        max_disp = range_from_prediction(disp)
     checked = sgbm_views(left, right, max_disp, fill=False)
     took = np.isfinite(checked)
     return np.where(took, checked, disp).astype(np.float32), took

@@ -150,9 +150,9 @@ def run(args) -> int:
     from cststereo.errors import ConfigError, CSTStereoError, InputError
 
     setup_runtime(args)
-    if args.fuse_sgbm:
-        from cststereo.baselines import require_opencv
+    from cststereo.baselines import fuse_sgbm, require_opencv
 
+    if args.fuse_sgbm:
         require_opencv("--fuse-sgbm")
     if args.vmax is not None and not args.vmax > 0:
         raise ConfigError(f"--vmax must be > 0 (px), got {args.vmax:g}")
@@ -205,7 +205,7 @@ def run(args) -> int:
             disp = res.disp[0, 0].float().cpu().numpy()
             fused = ""
             if args.fuse_sgbm:
-                disp, took = _fuse(disp, left, right, res.disp[0])
+                disp, took = fuse_sgbm(disp, left[0], right[0])  # range from this prediction
                 fused = f", SGBM's disparity in {100 * took.mean():.0f} % (--fuse-sgbm)"
             if rng is not None:
                 work = res.aux.get("disp_work", res.disp)
@@ -286,15 +286,6 @@ def _predict(model, left, right, iters, scale):
         H, W = left.shape[-2:]
         raise InputError(f"out of memory predicting a {H}x{W} (HxW) pair ({text.splitlines()[0] if text else exc!r}); "
                          "try --corr alt (memory grows with H*W, not H*W*W) or a smaller --scale") from None
-
-
-def _fuse(disp, left, right, pred):
-    """--fuse-sgbm: ``disp`` (H,W) with SGBM's checked disparity of the 1,3,H,W views where it
-    has one, searched from the prediction ``pred`` (1,H,W) as the self-training anchors are."""
-    from cststereo.baselines import fuse_sgbm
-    from cststereo.engine.selftrain import anchor_range
-
-    return fuse_sgbm(disp, left[0], right[0], anchor_range(pred))
 
 
 def _remove(paths, folder) -> None:

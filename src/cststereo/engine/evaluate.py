@@ -128,6 +128,8 @@ def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: s
     """
     from tqdm.auto import tqdm
 
+    from cststereo.baselines import fuse_sgbm as fuse
+
     device = torch.device(device)
     n = len(dataset) if limit is None else min(limit, len(dataset))
     per_image: list[dict] = []
@@ -153,10 +155,7 @@ def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: s
         pred = out.disp[0, 0].float().cpu().numpy()
         row = {"name": sample.name or str(i)}
         if fuse_sgbm:
-            from cststereo.baselines import fuse_sgbm as fuse
-            from cststereo.engine.selftrain import anchor_range
-
-            pred, took = fuse(pred, sample.left, sample.right, anchor_range(out.disp[0]))
+            pred, took = fuse(pred, sample.left, sample.right)  # SGBM's range from this prediction
             row["sgbm_share"] = float(took.mean())
         scores = _score(sample, pred, chosen, max_disp)
         for mask_name, m in scores.items():

@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 import torch
 
+from cststereo.baselines import range_from_prediction as anchor_range  # SGBM's range from a prediction
 from cststereo.config import replace, to_dict
 from cststereo.engine.batches import DatasetSpec, StepBatches, step_generator
 from cststereo.engine.distributed import SINGLE, Dist, init_distributed
@@ -188,13 +189,6 @@ def full_prediction(model, left: torch.Tensor, right: torch.Tensor, device, iter
     with teacher_mode(model, torch.device(device).type):
         out = _run(model, left[None].to(device).float(), right[None].to(device).float(), iters, keep=1)
     return out.disp[0].float()
-
-
-def anchor_range(teacher_disp: torch.Tensor) -> float:
-    """SGBM's search range from a model's prediction (no label read): 1.25x its 99th percentile,
-    at least 16 px (``sgbm_disparity`` adds its own 10 % margin)."""
-    top = float(torch.quantile(teacher_disp.detach().float().flatten().cpu(), 0.99))
-    return max(16.0, 1.25 * top)
 
 
 def sgbm_anchor(left: torch.Tensor, right: torch.Tensor, max_disp: float) -> torch.Tensor:
