@@ -205,7 +205,9 @@ def test_selection_reads_no_label(init_ckpt, tmp_path, anchor):
     assert runs[False] == runs[True]
     scores = [s for _, s in runs[False][0]]
     assert [st for st, _ in runs[False][0]] == [0, 2, 4]
-    assert runs[False][1]["step"] == [0, 2, 4][int(np.argmin(scores))]
+    # the kept step: the last whose score is within select_tolerance (1 %) of the lowest so far
+    kept = [st for i, st in enumerate([0, 2, 4]) if scores[i] <= min(scores[:i + 1]) * 1.01][-1]
+    assert runs[False][1]["step"] == kept and runs[False][1]["min_step"] == [0, 2, 4][int(np.argmin(scores))]
     assert runs[False][1]["select"] == "unsupervised"
 
 
@@ -284,6 +286,55 @@ def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better
         config.replace(cfg, {"select": "last"})
     with pytest.raises(ConfigError, match="stop_patience must be >= 0"):
         config.replace(cfg, {"stop_patience": -1})
+
+
+def test_select_tolerance_keeps_the_later_of_near_equal_students(init_ckpt, tmp_path, monkeypatch, capsys):
+    """select_tolerance=0.01: a later check within 1 % of the lowest score replaces the kept
+    student (the saved best_student is that step's student), the stopping patience still counts
+    from the lowest score, select_tolerance=0 keeps the lowest; stopping_replay.py agrees."""
+    from cststereo.cli import main
+    from cststereo.engine import selftrain as st
+
+    scores = [0.5, 0.4, 0.403, 0.41, 0.45]
+    scripted = iter([])
+
+    def fake_score(self, model, metrics):
+        return {"select_score": next(scripted)}
+
+    monkeypatch.setattr(st._Selector, "score", fake_score)
+    args = ["selftrain", "--init", init_ckpt, "--unlabelled", "synthetic", "--data", "preset=source",
+            "--data", "n=2", "--data", "size=[48,80]", "--no-progress", "--set", "batch_size=1",
+            "--set", "crop=[32,64]", "--set", "train_iters=2", "--set", "filters.iters=3",
+            "--set", "ema_every=1", "--set", "select_every=2", "--set", "save_every=2"]
+    kept = {}
+    for tol, steps, patience in ((0.01, 8, 0), (0.0, 8, 0), (0.01, 12, 2)):
+        scripted = iter(scores)
+        out = tmp_path / f"run_{tol}_{patience}"
+        rc = main(args + ["--out", str(out), "--set", f"steps={steps}", "--set", f"select_tolerance={tol}",
+                          "--set", f"stop_patience={patience}"])
+        assert rc == 0, capsys.readouterr().err
+        text = capsys.readouterr().out
+        best = json.loads((out / "best_student.json").read_text())
+        log = [json.loads(x) for x in open(out / "log.jsonl")]
+        assert read_checkpoint_metadata(out / "best_student.safetensors")["step"] == best["step"]
+        assert best["value"] == 0.4 and best["min_step"] == 2
+        kept[tol, patience] = (best["step"], [r["step"] for r in log if "select_score" in r])
+        if tol:
+            assert "within select_tolerance=0.01 of the lowest, 0.4 at step 2" in text
+    assert kept[0.01, 0] == (4, [0, 2, 4, 6, 8])  # 0.403 <= 0.404; 0.41 and 0.45 are not
+    assert kept[0.0, 0] == (2, [0, 2, 4, 6, 8])
+    assert kept[0.01, 2] == (4, [0, 2, 4, 6])  # two checks after the lowest (step 2): stop at 6
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "stopping_replay", Path(__file__).parents[1] / "benchmarks" / "stopping_replay.py")
+    replay = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(replay)
+    points = [(s, v, 0.0) for s, v in zip(range(0, 9, 2), scores)]
+    assert replay.replay(points, 0, 0.01) == (8, 4) and replay.replay(points, 0, 0.0) == (8, 2)
+    assert replay.replay(points, 2, 0.01) == (6, 4)
+    with pytest.raises(ConfigError, match="select_tolerance is a fraction"):
+        SelfTrainConfig(select_tolerance=1.5)
 
 
 # ---------------------------------------------------------------- real self-training from the CLI

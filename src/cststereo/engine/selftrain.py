@@ -53,6 +53,11 @@ class SelfTrainConfig(OptimConfig):
     select: Literal["unsupervised", "val", "last"] = "unsupervised"
     select_images: int = 8
     select_every: int = 0
+    # a later check whose score is within this fraction of the lowest score so far replaces the
+    # kept student (the score moves by about 1 % from check to check on curves that still fall:
+    # of near-equal students keep the longer-trained one; 0: the lowest score alone; chosen on the
+    # train split's recorded curves, docs/anchors.md "Stopping")
+    select_tolerance: float = 0.01
     # label-free stopping: end the run once this many selection checks in a row have not lowered
     # the best select_score (0: run all steps); with select=val the EPE on val_dataset decides
     stop_patience: int = 0
@@ -105,6 +110,9 @@ class SelfTrainConfig(OptimConfig):
             raise ConfigError(f"select_images must be >= 1, got {self.select_images}")
         if self.select_every < 0:
             raise ConfigError(f"select_every must be >= 0, got {self.select_every}")
+        if not 0 <= self.select_tolerance < 1:
+            raise ConfigError(f"select_tolerance is a fraction of the best score, in [0, 1); got "
+                              f"{self.select_tolerance}")
         if self.stop_patience < 0:
             raise ConfigError(f"stop_patience must be >= 0, got {self.stop_patience}")
         if self.stop_patience and self.select == "last":
@@ -523,10 +531,12 @@ class _Selector:
         return {}
 
     def stale_checks(self, step: int) -> int:
-        """Selection checks since the best one (0 when ``step`` is the best)."""
-        if self.best["step"] is None:
+        """Selection checks since the one with the lowest score (0 when ``step`` is it); a kept
+        later student within ``select_tolerance`` does not reset the count."""
+        best_step = self.best.get("min_step", self.best["step"])
+        if best_step is None:
             return 0
-        return (step - self.best["step"]) // self.cfg.select_interval
+        return (step - best_step) // self.cfg.select_interval
 
     def consider(self, model, step: int, metrics: dict[str, Any], meta: dict) -> None:
         from cststereo.models import save_checkpoint
@@ -534,10 +544,17 @@ class _Selector:
         value = metrics.get("select_score")
         if self.cfg.select == "last":
             better = True
-        else:
-            better = value is not None and value < self.best["value"]
+        elif value is None:
+            better = False
+        else:  # the lowest score so far, or a later one within select_tolerance of it
+            low = self.best["value"]
+            better = value < low or value <= low + self.cfg.select_tolerance * abs(low)
+            if value < low:
+                self.best.update(value=float(value), min_step=step)
         if better:
-            self.best.update(value=float(value) if value is not None else None, step=step)
+            if self.cfg.select == "last":
+                self.best.update(value=float(value) if value is not None else None)
+            self.best.update(step=step, kept_value=float(value) if value is not None else None)
             save_checkpoint(self.path, model, step=step, metrics=metrics,
                             extra={**meta, "selected_by": self.cfg.select})
             self.info_path.write_text(json.dumps(self.best))
