@@ -66,6 +66,9 @@ def test_demo_quick_writes_report_json_and_predictions(quick_demo):
     assert res["anchor"] == "none"  # anchor=auto: the bundled scenes self-train without anchors
     if baselines.have_opencv():  # make installs it; SGBM sits beside the networks in the table
         assert keys <= set(res["sgbm"]["real_test"]) and keys <= set(res["sgbm"]["motorcycle"])
+        # and the hybrid of the chosen student with SGBM (predict --fuse-sgbm)
+        assert keys <= set(res["after_fused"]["real_test"]) and 0 < res["after_fused"]["motorcycle"]["sgbm_share"] < 1
+        assert set(res["per_scene_epe"]["real_test"]["after_fused"]) == set(res["per_scene_epe"]["real_test"]["after"])
     per_scene = res["per_scene_epe"]["real_test"]
     assert len(per_scene["before"]) == 7 and set(per_scene["before"]) == set(per_scene["after"])
     assert np.mean(list(per_scene["before"].values())) == pytest.approx(res["before"]["real_test"]["epe"])
@@ -83,7 +86,11 @@ def test_demo_quick_writes_report_json_and_predictions(quick_demo):
     # the label-free choice: the lowest select_score of the run's log
     log = [json.loads(x) for x in open(out / "selftrain" / "log.jsonl")]
     scores = {r["step"]: r["select_score"] for r in log if "select_score" in r}
-    assert res["selected_step"] == min(scores, key=scores.get) and 0 in scores
+    steps = sorted(scores)  # the kept one: the last within 1 % (select_tolerance) of the lowest so far
+    kept = [st for i, st in enumerate(steps) if scores[st] <= min(scores[t] for t in steps[:i + 1]) * 1.01]
+    assert res["selected_step"] == kept[-1] and 0 in scores
+    if baselines.have_opencv():
+        assert "hybrid: CST student + SGBM" in md
 
 
 def test_demo_metrics_recompute_from_predictions_and_gt(quick_demo):
@@ -99,6 +106,11 @@ def test_demo_metrics_recompute_from_predictions_and_gt(quick_demo):
             assert m[k] == pytest.approx(res[phase]["motorcycle"][k], rel=1e-6, abs=1e-9), (phase, k)
     same = np.array_equal(io.read_pfm(pred_dir / f"{s.name}_before.pfm"), io.read_pfm(pred_dir / f"{s.name}_after.pfm"))
     assert same == (res["selected_step"] == 0)  # "after" is the checkpoint chosen without labels
+    if baselines.have_opencv():  # the hybrid row: the chosen student's prediction fused by hand
+        fused, took = baselines.fuse_sgbm(io.read_pfm(pred_dir / f"{s.name}_after.pfm"), s.left, s.right)
+        m = disparity_metrics(fused, gt, valid)
+        assert m["epe"] == pytest.approx(res["after_fused"]["motorcycle"]["epe"], rel=1e-6)
+        assert float(took.mean()) == pytest.approx(res["after_fused"]["motorcycle"]["sgbm_share"], rel=1e-6)
     teacher = io.read_pfm(pred_dir / f"{s.name}_after_teacher.pfm")
     m = disparity_metrics(teacher, gt, valid)
     assert m["epe"] == pytest.approx(res["after_teacher"]["motorcycle"]["epe"], rel=1e-6)

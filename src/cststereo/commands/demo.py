@@ -90,6 +90,9 @@ def run(args) -> int:
     if key in result["sgbm"]:
         g = result["sgbm"][key]
         print(f"{key}: SGBM EPE {g['epe']:.2f} px, bad-2 {g['bad2']:.1f} %")
+    if key in result.get("after_fused", {}):
+        f = result["after_fused"][key]
+        print(f"{key}: student + SGBM (predict --fuse-sgbm) EPE {f['epe']:.2f} px, bad-2 {f['bad2']:.1f} %")
     print(f"keep: {result['keep']}")
     print(f"report: {args.out}/report.html  metrics: {args.out}/metrics.json  ({result['seconds']:.0f} s)")
     return 0

@@ -197,24 +197,32 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     paths = selftrain(st_cfg, run_dir, progress=progress, tensorboard=False)
     best = json.loads((run_dir / "best_student.json").read_text())
     say(f"[4/4] evaluating the chosen student (step {best['step']}) and the final teacher")
-    after = score(load_checkpoint(paths["best_student"], device=cfg.device), "after")
+    chosen = load_checkpoint(paths["best_student"], device=cfg.device)
+    after = score(chosen, "after")
     after_teacher = score(load_checkpoint(paths["teacher"], device=cfg.device), "after_teacher")
+    after_fused = {}
+    if sgbm:  # the hybrid of `predict --fuse-sgbm` with the chosen student (SGBM searched from its
+        for key, ds in evals.items():  # prediction, no label read), where SGBM is shown
+            r = evaluate(chosen, ds, benchmark=None, device=cfg.device, progress=False, fuse_sgbm=True)
+            after_fused[key] = {**_metrics(r["tables"]["all"]), "sgbm_share": r["sgbm_share"]}
+            per_scene[key]["after_fused"] = {row["name"]: row["all"]["epe"] for row in r["per_image"]}
     unchanged = best["step"] == 0
     keep = ("selftrain/best_student.safetensors is the unchanged pretrained model: no self-trained "
             "checkpoint scored better on the label-free criterion, so keep using "
             f"{cfg.checkpoint}" if unchanged else
-            f"selftrain/best_student.safetensors (the student of step {best['step']}, lowest label-free "
+            f"selftrain/best_student.safetensors (the student of step {best['step']}, best label-free "
             "score on the unlabelled images); use it with `cststereo predict -c OUT/selftrain/"
             "best_student.safetensors` (add `--fuse-sgbm` to take OpenCV SGBM's disparity where its "
             "left-right check passes and the student's elsewhere, measured in docs/anchors.md)")
     result = {
-        "before": before, "after": after, "after_teacher": after_teacher, "sgbm": sgbm,
+        "before": before, "after": after, "after_teacher": after_teacher, "after_fused": after_fused, "sgbm": sgbm,
         "sgbm_settings": sgbm_note, "per_scene_epe": per_scene, "confidence": confidence,
         "main_set": main_key, "steps": cfg.steps, "selected_step": best["step"],
         "selected_is_start": unchanged, "keep": keep, "teacher_input": teacher_input,
         "seconds": time.time() - t_start, "resolution": _resolution(evals, cfg),
-        "selection": ("student checkpoint with the lowest label-free score (photometric error of the "
-                      "right view warped by the prediction + left-right consistency"
+        "selection": ("student checkpoint with the lowest label-free score, or a later one within 1 % of "
+                      "it (select_tolerance; photometric error of the right view warped by the prediction "
+                      "+ left-right consistency"
                       + (", half and half with the share of SGBM-anchored pixels it disagrees with"
                          if anchor == "sgbm" else "")
                       + f", {cfg.select_images} unlabelled images, every {cfg.check_every} steps, step 0 "

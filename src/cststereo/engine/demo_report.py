@@ -16,7 +16,8 @@ CONF_LABEL = {"oracle": "oracle (by true error)", "w_soft": "w_soft = w_rc * w_i
 SET_LABEL = {"real_test": "held-out real scenes (7 Middlebury test scenes, half size)",
              "motorcycle": "Motorcycle (Middlebury 2014)", "user_pairs": "your pairs"}
 MODELS = (("pretrained", "before"), ("SGBM (OpenCV)", "sgbm"), ("CST student (chosen without labels)", "after"),
-          ("CST teacher (EMA, final)", "after_teacher"))
+          ("CST teacher (EMA, final)", "after_teacher"),
+          ("hybrid: CST student + SGBM where its left-right check passes (predict --fuse-sgbm)", "after_fused"))
 
 
 def _metric_rows(result: dict) -> list[dict]:
@@ -38,8 +39,9 @@ def _confidence_rows(conf: dict) -> list[dict]:
 
 def per_scene_figure(per_scene: dict[str, dict[str, float]], path: Path, title: str) -> Path:
     """Grouped bars: EPE of every scene for each model (``{model: {scene: epe}}``)."""
-    labels = {"before": "pretrained", "sgbm": "SGBM", "after": "CST student", "after_teacher": "CST teacher"}
-    models = [m for m in ("before", "sgbm", "after", "after_teacher") if m in per_scene]
+    labels = {"before": "pretrained", "sgbm": "SGBM", "after": "CST student", "after_teacher": "CST teacher",
+              "after_fused": "student + SGBM"}
+    models = [m for m in labels if m in per_scene]
     scenes = list(per_scene[models[0]])
     fig = FIG._new_figure((max(640, 90 * len(scenes) + 160), 360))
     ax = fig.add_subplot(1, 1, 1)
@@ -97,7 +99,10 @@ def build_demo_report(out: Path, result: dict, main_ds, before_model, before: np
         "Before and after self-training, next to SGBM",
         text=("Mean over pairs of per-pair metrics on the valid ground-truth pixels (EPE in px; D1 = error "
               "> 3 px and > 5 % of GT; bad-x = % of pixels with error > x px). "
-              f"SGBM: {result.get('sgbm_settings', 'not run')}."),
+              f"SGBM: {result.get('sgbm_settings', 'not run')}."
+              + (" The hybrid takes SGBM's left-right-checked disparity (searched up to 1.25x the "
+                 "student's 99th percentile, no label read) and the student's elsewhere; it is not the "
+                 "self-trained network itself." if result.get("after_fused") else "")),
         table=_metric_rows(result),
         figures=[(f"{s.name}: left view, disparity and errors before/after (shared scales)", "figures/figure.png")]))
     figs = []
