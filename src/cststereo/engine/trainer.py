@@ -385,10 +385,10 @@ STATE_FILE = "trainer_state.pt"
 RUN_MARKERS = ("config.json", STATE_FILE, "log.jsonl")
 RUN_FILES = RUN_MARKERS + ("best_student.json", "trainer_state.prev.pt")
 # Config keys a resume may change: the length of the run, where it runs, the divergence patience,
-# the label-free stopping patience (selftrain).
-RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row", "stop_patience")
+# the label-free stopping patience and selection tolerance (selftrain).
+RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row", "stop_patience", "select_tolerance")
 # Keys added after runs were saved without them: a saved config lacking one ran with this value.
-ADDED_KEYS = {"amp": "none", "max_nonfinite_in_a_row": 10}
+ADDED_KEYS = {"amp": "none", "max_nonfinite_in_a_row": 10, "compile_teacher": False}
 
 
 def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
