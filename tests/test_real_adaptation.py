@@ -205,8 +205,10 @@ def test_selection_reads_no_label(init_ckpt, tmp_path, anchor):
     assert runs[False] == runs[True]
     scores = [s for _, s in runs[False][0]]
     assert [st for st, _ in runs[False][0]] == [0, 2, 4]
-    # the kept step: the last whose score is within select_tolerance (1 %) of the lowest so far
-    kept = [st for i, st in enumerate([0, 2, 4]) if scores[i] <= min(scores[:i + 1]) * 1.01][-1]
+    # the kept step: the last whose score is within the default select_tolerance of the lowest so
+    # far (1 % with anchors, 0 without)
+    tol = 1.01 if anchor == "sgbm" else 1.0
+    kept = [st for i, st in enumerate([0, 2, 4]) if scores[i] <= min(scores[:i + 1]) * tol][-1]
     assert runs[False][1]["step"] == kept and runs[False][1]["min_step"] == [0, 2, 4][int(np.argmin(scores))]
     assert runs[False][1]["select"] == "unsupervised"
 
@@ -335,6 +337,9 @@ def test_select_tolerance_keeps_the_later_of_near_equal_students(init_ckpt, tmp_
     assert replay.replay(points, 2, 0.01) == (6, 4)
     with pytest.raises(ConfigError, match="select_tolerance is a fraction"):
         SelfTrainConfig(select_tolerance=1.5)
+    # the default: 1 % with SGBM anchors (chosen on anchored train curves), the lowest score without
+    assert SelfTrainConfig().tolerance == 0.0 and SelfTrainConfig(anchor="sgbm").tolerance == 0.01
+    assert SelfTrainConfig(anchor="sgbm", select_tolerance=0.0).tolerance == 0.0
 
 
 # ---------------------------------------------------------------- real self-training from the CLI

@@ -86,9 +86,7 @@ def test_demo_quick_writes_report_json_and_predictions(quick_demo):
     # the label-free choice: the lowest select_score of the run's log
     log = [json.loads(x) for x in open(out / "selftrain" / "log.jsonl")]
     scores = {r["step"]: r["select_score"] for r in log if "select_score" in r}
-    steps = sorted(scores)  # the kept one: the last within 1 % (select_tolerance) of the lowest so far
-    kept = [st for i, st in enumerate(steps) if scores[st] <= min(scores[t] for t in steps[:i + 1]) * 1.01]
-    assert res["selected_step"] == kept[-1] and 0 in scores
+    assert res["selected_step"] == min(scores, key=scores.get) and 0 in scores  # no anchors: tolerance 0
     if baselines.have_opencv():
         assert "hybrid: CST student + SGBM" in md
 

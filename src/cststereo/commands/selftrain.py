@@ -207,7 +207,7 @@ def recommendation(out, cfg, end_step: int | None = None) -> str:
         shown = f"{value:.4g}" if isinstance(value, (int, float)) else "?"
         kept, low_step = info.get("kept_value", value), info.get("min_step", step)
         if low_step != step and isinstance(kept, (int, float)):  # a later, near-equal check
-            shown = (f"{kept:.4g}, within select_tolerance={cfg.select_tolerance:g} of the lowest, {shown} "
+            shown = (f"{kept:.4g}, within select_tolerance={cfg.tolerance:g} of the lowest, {shown} "
                      f"at step {low_step}: of near-equal students the later")
         why = {"unsupervised": f"the lowest label-free consistency score ({shown}) on unlabelled images",
                "val": f"the lowest validation EPE ({shown} px) on the labelled val_dataset",

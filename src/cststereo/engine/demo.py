@@ -220,8 +220,9 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
         "main_set": main_key, "steps": cfg.steps, "selected_step": best["step"],
         "selected_is_start": unchanged, "keep": keep, "teacher_input": teacher_input,
         "seconds": time.time() - t_start, "resolution": _resolution(evals, cfg),
-        "selection": ("student checkpoint with the lowest label-free score, or a later one within 1 % of "
-                      "it (select_tolerance; photometric error of the right view warped by the prediction "
+        "selection": ("student checkpoint with the lowest label-free score"
+                      + (", or a later one within 1 % of it (select_tolerance)" if anchor == "sgbm" else "")
+                      + " (photometric error of the right view warped by the prediction "
                       "+ left-right consistency"
                       + (", half and half with the share of SGBM-anchored pixels it disagrees with"
                          if anchor == "sgbm" else "")

@@ -55,9 +55,10 @@ class SelfTrainConfig(OptimConfig):
     select_every: int = 0
     # a later check whose score is within this fraction of the lowest score so far replaces the
     # kept student (the score moves by about 1 % from check to check on curves that still fall:
-    # of near-equal students keep the longer-trained one; 0: the lowest score alone; chosen on the
-    # train split's recorded curves, docs/anchors.md "Stopping")
-    select_tolerance: float = 0.01
+    # of near-equal students keep the longer-trained one; 0: the lowest score alone). None: 0.01
+    # with anchors (chosen on the train split's recorded anchored curves, docs/anchors.md
+    # "Stopping"), 0 without (no train curve without anchors recorded the score to choose on)
+    select_tolerance: float | None = None
     # label-free stopping: end the run once this many selection checks in a row have not lowered
     # the best select_score (0: run all steps); with select=val the EPE on val_dataset decides
     stop_patience: int = 0
@@ -110,7 +111,7 @@ class SelfTrainConfig(OptimConfig):
             raise ConfigError(f"select_images must be >= 1, got {self.select_images}")
         if self.select_every < 0:
             raise ConfigError(f"select_every must be >= 0, got {self.select_every}")
-        if not 0 <= self.select_tolerance < 1:
+        if self.select_tolerance is not None and not 0 <= self.select_tolerance < 1:
             raise ConfigError(f"select_tolerance is a fraction of the best score, in [0, 1); got "
                               f"{self.select_tolerance}")
         if self.stop_patience < 0:
@@ -120,6 +121,13 @@ class SelfTrainConfig(OptimConfig):
                               "select=last has no score: use select=unsupervised or select=val")
         if self.anchor != "none" and not self.anchor_weight > 0:
             raise ConfigError(f"anchor_weight must be > 0, got {self.anchor_weight}")
+
+    @property
+    def tolerance(self) -> float:
+        """The selection tolerance in effect (``select_tolerance``, or its default by ``anchor``)."""
+        if self.select_tolerance is not None:
+            return float(self.select_tolerance)
+        return 0.01 if self.anchor != "none" else 0.0
 
     @property
     def select_interval(self) -> int:
@@ -548,7 +556,7 @@ class _Selector:
             better = False
         else:  # the lowest score so far, or a later one within select_tolerance of it
             low = self.best["value"]
-            better = value < low or value <= low + self.cfg.select_tolerance * abs(low)
+            better = value < low or value <= low + self.cfg.tolerance * abs(low)
             if value < low:
                 self.best.update(value=float(value), min_step=step)
         if better:
