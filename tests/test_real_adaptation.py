@@ -233,6 +233,17 @@ def test_select_modes(init_ckpt, tmp_path):
     assert best["step"] == min(val, key=val.get)
 
 
+def _stopping_replay():
+    """benchmarks/stopping_replay.py as a module (it replays the engine's selection rules)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "stopping_replay", Path(__file__).parents[1] / "benchmarks" / "stopping_replay.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better_score(
         init_ckpt, tmp_path, monkeypatch, capsys):
     """stop_patience=2: the run stops at the second check in a row that does not beat the best
@@ -257,12 +268,7 @@ def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better
     assert [(r["step"], r["best_step"]) for r in log if r.get("stopped_early")] == [(6, 2)]
     assert json.loads((out / "best_student.json").read_text())["step"] == 2
     # benchmarks/stopping_replay.py, which replays the rule on recorded curves, decides the same
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "stopping_replay", Path(__file__).parents[1] / "benchmarks" / "stopping_replay.py")
-    replay = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(replay)
+    replay = _stopping_replay()
     points = [(st_, sc, 0.0) for st_, sc in zip(range(0, 13, 2), [0.5, 0.4, 0.45, 0.41, 0.3, 0.2, 0.1])]
     assert replay.replay(points, 2) == (6, 2) and replay.replay(points, 0) == (12, 12)
     assert torch.load(out / "trainer_state.pt", weights_only=True)["step"] == 6
@@ -326,12 +332,7 @@ def test_select_tolerance_keeps_the_later_of_near_equal_students(init_ckpt, tmp_
     assert kept[0.01, 0] == (4, [0, 2, 4, 6, 8])  # 0.403 <= 0.404; 0.41 and 0.45 are not
     assert kept[0.0, 0] == (2, [0, 2, 4, 6, 8])
     assert kept[0.01, 2] == (4, [0, 2, 4, 6])  # two checks after the lowest (step 2): stop at 6
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "stopping_replay", Path(__file__).parents[1] / "benchmarks" / "stopping_replay.py")
-    replay = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(replay)
+    replay = _stopping_replay()
     points = [(s, v, 0.0) for s, v in zip(range(0, 9, 2), scores)]
     assert replay.replay(points, 0, 0.01) == (8, 4) and replay.replay(points, 0, 0.0) == (8, 2)
     assert replay.replay(points, 2, 0.01) == (6, 4)
