@@ -552,6 +552,7 @@ class _Selector:
         value = metrics.get("select_score")
         if self.cfg.select == "last":
             better = True
+            self.best["value"] = float(value) if value is not None else None
         elif value is None:
             better = False
         else:  # the lowest score so far, or a later one within select_tolerance of it
@@ -560,8 +561,6 @@ class _Selector:
             if value < low:
                 self.best.update(value=float(value), min_step=step)
         if better:
-            if self.cfg.select == "last":
-                self.best.update(value=float(value) if value is not None else None)
             self.best.update(step=step, kept_value=float(value) if value is not None else None)
             save_checkpoint(self.path, model, step=step, metrics=metrics,
                             extra={**meta, "selected_by": self.cfg.select})
