@@ -360,14 +360,20 @@ def check_npy_size(path: Path) -> None:
                               "to read it")
 
 
-def _read_npy_disparity(path: Path) -> np.ndarray:
+def load_npy(path: Path, what: str = "disparity") -> np.ndarray:
+    """A .npy array read without pickle, its header checked against the file size first
+    (:func:`check_npy_size`); a :class:`FileFormatError` naming ``what`` when it cannot be read."""
     try:
         check_npy_size(path)
-        arr = np.load(path, allow_pickle=False)
+        return np.load(path, allow_pickle=False)
     except FileFormatError:
         raise
     except (OSError, ValueError, EOFError) as exc:
-        raise FileFormatError(f"{path}: cannot read .npy disparity ({exc})") from exc
+        raise FileFormatError(f"{path}: cannot read .npy {what} ({exc})") from exc
+
+
+def _read_npy_disparity(path: Path) -> np.ndarray:
+    arr = load_npy(path, "disparity")
     try:
         return _as_2d(str(path), arr).astype(np.float32)
     except InputError as exc:

@@ -66,7 +66,7 @@ def read_prediction(path: str | Path) -> np.ndarray:
 
     Raises :class:`InputError` when a .pfm/.npy prediction holds NaN or inf.
     """
-    from cststereo.io import read_disparity, read_pfm
+    from cststereo.io import load_npy, read_disparity, read_pfm
 
     p = Path(path)
     disp, _ = read_disparity(p)  # validates the file and its format
@@ -74,7 +74,7 @@ def read_prediction(path: str | Path) -> np.ndarray:
     if suffix == ".pfm":
         disp = read_pfm(p)
     elif suffix == ".npy":
-        disp = _drop_channel(np.load(p, allow_pickle=False)).astype(np.float32)
+        disp = _drop_channel(load_npy(p, "prediction")).astype(np.float32)
     bad = int((~np.isfinite(disp)).sum())
     if bad:
         raise InputError(f"{p}: prediction has {bad} NaN/inf values of {disp.size}; "
@@ -93,16 +93,9 @@ def read_valid_mask(path: str | Path, mask_value: int = 255) -> np.ndarray:
     if suffix == ".npy":
         if not p.is_file():
             raise FileFormatError(f"{p}: not found")
-        from cststereo.io import check_npy_size
+        from cststereo.io import load_npy
 
-        try:
-            check_npy_size(p)
-            arr = np.load(p, allow_pickle=False)
-        except FileFormatError:
-            raise
-        except (OSError, ValueError, EOFError) as exc:
-            raise FileFormatError(f"{p}: cannot read .npy mask ({exc})") from None
-        arr = _drop_channel(arr)
+        arr = _drop_channel(load_npy(p, "mask"))
         if arr.ndim != 2:
             raise FileFormatError(f"{p}: mask must be an H,W array, got shape {arr.shape}")
         return arr.astype(bool)
