@@ -14,6 +14,17 @@ def init_ckpt(tmp_path_factory):
     return str(path)
 
 
+@pytest.fixture(scope="session")
+def quick_demo(tmp_path_factory):
+    """The output folder of one ``cststereo demo --quick`` run end to end (about a minute): the
+    demo's tests read it, and the help examples' test checks its ``--quick`` example against it."""
+    from cststereo.cli import main
+
+    out = tmp_path_factory.mktemp("demo") / "out"
+    assert main(["demo", "--quick", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
 @pytest.fixture()
 def few_held_out_scenes(tmp_path, monkeypatch):
     """The demo with two of its seven bundled held-out real scenes (the quick demo's own test

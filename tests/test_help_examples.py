@@ -6,7 +6,9 @@ pairs, stand-ins for the authors' RAFT-Stereo weights and for downloaded benchma
 them quick, EXTRA appends tiny settings (few steps, small crops, few iterations) after the
 example's own arguments; the example text itself is what is run, and a command that fails is
 reported with the example. The order follows the help's story: train and selftrain write the
-checkpoints the later examples use.
+checkpoints the later examples use. The demo examples run up to the engine: their configs are
+checked, the ``--quick`` one against the quick_demo fixture's run end to end (shared with the
+demo's own tests, so the suite runs the demo once).
 """
 import shlex
 import time
@@ -34,8 +36,9 @@ EXTRA = {
     "predict": [("", ["--iters", "2", "--no-progress"])],
     "confidence": [("", ["--iters", "2", "--limit", "1", "--no-progress"])],
     "export": [("", ["--size", "64x96", "--iters", "2"])],
-    # the first demo example runs end to end with these; the other two up to the engine (same result)
-    "demo": [("", ["--quick", "--steps", "1", "--set", "select_images=1", "--set", "sgbm=false", "--no-progress"])],
+    # the demo examples run up to the engine; the --quick one must be the run of the quick_demo
+    # fixture (end to end, once per session), whose result they all get
+    "demo": [("", ["--no-progress"])],
 }
 # each command's examples, in this order (dependencies first)
 ORDER = ("synth", "train", "selftrain", "evaluate", "predict", "confidence", "metrics", "export", "demo")
@@ -134,18 +137,15 @@ def keep_threads():
     torch.set_num_threads(n)
 
 
-def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_threads, few_held_out_scenes):
+def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_threads, quick_demo):
+    import json
+
     import cststereo.engine.demo as demo_engine
+    from cststereo.config import to_dict
 
-    real_run_demo = demo_engine.run_demo
-    demo_calls, demo_result = [], {}
-
-    def quick_demo(cfg, out_dir, progress=True):
-        demo_calls.append(cfg)
-        demo_result.update(real_run_demo(cfg, out_dir, progress=progress))
-        return demo_result
-
-    monkeypatch.setattr(demo_engine, "run_demo", quick_demo)
+    quick = json.loads((quick_demo / "metrics.json").read_text())  # `demo --quick`, run end to end
+    demo_calls = []
+    monkeypatch.setattr(demo_engine, "run_demo", _config_only(demo_calls, quick))
     ran, times = [], {}
     for command in ORDER:
         for example in help_examples(command):
@@ -153,9 +153,6 @@ def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_t
             assert words[:2] == ["cststereo", command], example
             args = example.split(command, 1)[1].strip()
             argv = words[1:] + _extra(command, args)
-            if command == "demo" and demo_calls:
-                # one demo run end to end (about 30 s); the others are checked up to the engine
-                monkeypatch.setattr(demo_engine, "run_demo", _config_only(demo_calls, demo_result))
             t0 = time.perf_counter()
             rc = main(argv + (["--threads", "1"] if "--threads" not in argv else []))
             captured = capsys.readouterr()
@@ -164,7 +161,10 @@ def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_t
             ran.append(example)
     assert (scratch / "runs" / "cst" / "best_student.safetensors").is_file()
     assert (scratch / "pred_half" / "000000.png").is_file() and (scratch / "eval_out" / "metrics.json").is_file()
-    assert len(demo_calls) == len(help_examples("demo"))
+    configs = {e: to_dict(c) for e, c in zip(help_examples("demo"), demo_calls, strict=True)}
+    # the --quick example is the quick_demo fixture's run; the plain one is the full `make demo`
+    assert [e for e, c in configs.items() if c == quick["config"]] == ["cststereo demo --quick --out demo_quick"]
+    assert configs["cststereo demo --out demo_out"] == to_dict(demo_engine.DemoConfig())
     user = [c for c in demo_calls if c.left]
     assert user and user[0].real_scale == 0.5  # --scale 0.5 of the own-pairs example
     assert len(ran) == sum(len(help_examples(c)) for c in ORDER)
@@ -172,12 +172,14 @@ def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_t
 
 
 def _config_only(calls, result):
+    """run_demo up to the engine: records the config, checks the pairs it names, and returns the
+    result of the one demo run end to end (the quick_demo fixture's)."""
     def run(cfg, out_dir, progress=True):
         from pathlib import Path
 
         calls.append(cfg)
         for p in (*cfg.left, *cfg.right):
             assert Path(p).is_file(), p
-        return result  # what the one full run returned
+        return result
 
     return run

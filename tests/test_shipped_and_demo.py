@@ -47,15 +47,6 @@ def test_every_shipped_model_is_positive_self_describing_and_beats_random_weight
     assert float((d > 0).float().mean()) > 0.99
 
 
-@pytest.fixture(scope="module")
-def quick_demo(tmp_path_factory):
-    from cststereo.cli import main
-
-    out = tmp_path_factory.mktemp("demo") / "out"
-    assert main(["demo", "--quick", "--out", str(out), "--no-progress"]) == 0
-    return out
-
-
 def test_demo_quick_writes_report_json_and_predictions(quick_demo):
     out = quick_demo
     res = json.loads((out / "metrics.json").read_text())
