@@ -196,6 +196,11 @@ def test_selection_reads_no_label(init_ckpt, tmp_path, anchor):
         log = [json.loads(x) for x in open(tmp_path / f"run_{poison}" / "log.jsonl")]
         runs[poison] = ([(r["step"], r["select_score"]) for r in log if "select_score" in r],
                         json.loads((tmp_path / f"run_{poison}" / "best_student.json").read_text()))
+        for r in (r for r in log if "select_score" in r):  # each image's own score is logged too
+            per = r["select_per_image"]
+            assert len(per) == 2 and np.mean(list(per.values())) == pytest.approx(r["select_score"], rel=1e-9)
+            if anchor == "sgbm":  # one image of each dataset, told apart though their names match
+                assert sorted(k.split("/")[0] for k in per) == ["0", "1"]
         if anchor == "sgbm":  # the score's two terms are logged, and mixed half and half
             checks = [r for r in log if "select_score" in r]
             assert all(0 < r["select_anchor"] < 1 for r in checks)

@@ -520,15 +520,17 @@ class _Selector:
         if self.cfg.select == "unsupervised":
             from cststereo.selftrain.selection import unsupervised_score
 
-            scores, photo, agree = [], [], []
+            scores, photo, agree = {}, [], []
             for j, (ds, idx) in enumerate(self.images):
                 anchors = self._anchors_of(j, ds, idx)
                 r = unsupervised_score(model, ds, indices=idx, iters=self.cfg.val_iters, device=self.device,
                                        anchors=anchors)
-                scores += list(r["per_image"].values())
+                prefix = f"{j}/" if len(self.images) > 1 else ""  # names may repeat across datasets
+                scores.update({prefix + name: v for name, v in r["per_image"].items()})
                 photo += list(r["photo"].values())
                 agree += [v for v in r.get("anchor", {}).values() if v == v]
-            out = {"select_score": sum(scores) / len(scores)}
+            # the images' own scores too: a later replay can compare two checks image by image
+            out = {"select_score": sum(scores.values()) / len(scores), "select_per_image": scores}
             if self.labeller is not None:  # with anchors: the two terms, for the record
                 out["select_photo"] = sum(photo) / len(photo)
                 if agree:
