@@ -105,6 +105,14 @@ def test_read_disparity_pfm_validity(tmp_path):
     np.testing.assert_array_equal(valid, [[True, False, False], [False, False, True]])
     np.testing.assert_array_equal(disp, [[1.5, 0, 0], [0, 0, 300.0]])  # invalid -> 0
     assert disp.dtype == np.float32 and valid.dtype == bool
+    raw = io.read_disparity_raw(tmp_path / "d.pfm")  # the values as stored, nothing zeroed
+    np.testing.assert_array_equal(raw, d)
+    assert raw.dtype == np.float32
+    np.save(tmp_path / "d.npy", d[..., None])  # H,W,1 accepted
+    np.testing.assert_array_equal(io.read_disparity_raw(tmp_path / "d.npy"), d)
+    io.write_pfm(tmp_path / "rgb.pfm", np.zeros((2, 3, 3), np.float32))
+    with pytest.raises(FileFormatError, match="1 channel"):
+        io.read_disparity_raw(tmp_path / "rgb.pfm")
 
 
 def _png16(path, values: np.ndarray) -> None:

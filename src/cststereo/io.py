@@ -391,8 +391,18 @@ def read_disparity(path: PathLike, scale: float | None = None) -> tuple[np.ndarr
       value 0 = invalid.
     * ``.npy``: an H,W array; valid = finite and d > 0.
 
-    ``scale`` applies to ``.png`` only.
+    ``scale`` applies to ``.png`` only. :func:`read_disparity_raw` gives the values as stored.
     """
+    disp = read_disparity_raw(path, scale)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(disp) & (disp > 0)
+    disp = np.where(valid, disp, np.float32(0)).astype(np.float32)
+    return disp, valid
+
+
+def read_disparity_raw(path: PathLike, scale: float | None = None) -> np.ndarray:
+    """A disparity file's values as stored, float32 H,W (inf, NaN and d <= 0 kept; a 16-bit PNG's
+    invalid 0 stays 0), with the format checks of :func:`read_disparity`."""
     p = _existing(path)
     suffix = p.suffix.lower()
     if scale is not None and suffix != ".png":
@@ -407,10 +417,7 @@ def read_disparity(path: PathLike, scale: float | None = None) -> tuple[np.ndarr
         disp = _read_npy_disparity(p)
     else:
         raise FileFormatError(f"{p}: unknown disparity format {suffix!r}; expected .pfm, .png (16-bit) or .npy")
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(disp) & (disp > 0)
-    disp = np.where(valid, disp, np.float32(0)).astype(np.float32)
-    return disp, valid
+    return disp.astype(np.float32, copy=False)
 
 
 def write_kitti_disparity(path: PathLike, disp, valid=None, scale: float = 256.0) -> None:

@@ -66,15 +66,10 @@ def read_prediction(path: str | Path) -> np.ndarray:
 
     Raises :class:`InputError` when a .pfm/.npy prediction holds NaN or inf.
     """
-    from cststereo.io import load_npy, read_disparity, read_pfm
+    from cststereo.io import read_disparity_raw
 
     p = Path(path)
-    disp, _ = read_disparity(p)  # validates the file and its format
-    suffix = p.suffix.lower()
-    if suffix == ".pfm":
-        disp = read_pfm(p)
-    elif suffix == ".npy":
-        disp = _drop_channel(load_npy(p, "prediction")).astype(np.float32)
+    disp = read_disparity_raw(p)
     bad = int((~np.isfinite(disp)).sum())
     if bad:
         raise InputError(f"{p}: prediction has {bad} NaN/inf values of {disp.size}; "
