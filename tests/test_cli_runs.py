@@ -204,3 +204,38 @@ def test_progress_lines_without_a_terminal():
         assert "\r" not in text
         assert [int(x.split()[2].split("/")[0]) for x in text.splitlines()] == expect
         opt, sched = make_optimizer(model.parameters(), lr=1e-3, weight_decay=0.0, total_steps=5)
+
+
+@pytest.mark.parametrize("pad", [0, 100])
+def test_schedule_pad_sets_where_the_one_cycle_ends(pad):
+    """The lr each step uses follows the linear one-cycle over steps + schedule_pad, computed here
+    by hand: with 0 it reaches (about) zero at the last step, with 100 the last step still has
+    about (pad + 1) / (the anneal's length) of the peak."""
+    from cststereo.engine.trainer import OptimConfig
+
+    steps, peak = 50, 2.0
+    opt, sched = OptimConfig(lr=peak, pct_start=0.1, schedule_pad=pad).build_optimizer(
+        torch.nn.Linear(2, 1).parameters(), steps)
+    used = []
+    for _ in range(steps):
+        used.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    total = steps + pad
+    up_end = 0.1 * total - 1  # torch's OneCycleLR: the warm-up phase ends at step pct_start * T - 1
+    lo_start, lo_end = peak / 25, peak / 25 / 1e4
+    expect = [lo_start + (peak - lo_start) * t / up_end if t <= up_end
+              else peak + (lo_end - peak) * (t - up_end) / (total - 1 - up_end) for t in range(steps)]
+    assert used == pytest.approx(expect, rel=1e-6)
+    if pad == 0:
+        assert used[-1] < 1e-3 * peak
+    else:
+        assert used[-1] == pytest.approx(peak * (pad + 1) / (total - 1 - up_end), rel=0.02)
+
+
+def test_schedule_pad_must_not_be_negative():
+    from cststereo.engine.trainer import OptimConfig
+    from cststereo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="schedule_pad"):
+        OptimConfig(schedule_pad=-1)

@@ -38,6 +38,9 @@ class OptimConfig:
 
     max_nonfinite_in_a_row: consecutive skipped (non-finite) steps after which the run stops.
     amp: ``bf16`` runs the trained model's forward pass under bf16 autocast (losses in float32).
+    schedule_pad: the one-cycle schedule runs over ``steps + schedule_pad`` steps (the RAFT-Stereo
+    recipe's 100, negligible in a long run); the lr at the last step is then ``lr * schedule_pad /
+    (steps + schedule_pad)``, half the peak in a 100-step run; 0 decays it to zero at the last step.
     """
 
     lr: float = 2e-4
@@ -46,15 +49,18 @@ class OptimConfig:
     grad_clip: float = 1.0
     max_nonfinite_in_a_row: int = 10
     amp: Literal["none", "bf16"] = "none"
+    schedule_pad: int = 100
 
     def __post_init__(self) -> None:
         if self.max_nonfinite_in_a_row < 1:
             raise ConfigError(f"max_nonfinite_in_a_row must be >= 1, got {self.max_nonfinite_in_a_row}")
+        if self.schedule_pad < 0:
+            raise ConfigError(f"schedule_pad must be >= 0, got {self.schedule_pad}")
 
     def build_optimizer(self, params, total_steps: int, **kwargs):
         """:func:`make_optimizer` with these fields over ``total_steps`` (``kwargs``: its other options)."""
         return make_optimizer(params, lr=self.lr, weight_decay=self.weight_decay, total_steps=total_steps,
-                              pct_start=self.pct_start, **kwargs)
+                              pct_start=self.pct_start, pad=self.schedule_pad, **kwargs)
 
     def autocast(self, device: torch.device):
         """The autocast context of the trained model's forward pass."""
@@ -63,10 +69,11 @@ class OptimConfig:
 
 def make_optimizer(params, *, lr: float, weight_decay: float, total_steps: int,
                    pct_start: float = 0.01, eps: float = 1e-8, optimizer: str = "adamw",
-                   schedule: str = "onecycle", epoch_steps: int = 500):
+                   schedule: str = "onecycle", epoch_steps: int = 500, pad: int = 100):
     """Optimiser and per-step schedule.
 
-    Default: AdamW + linear one-cycle (the RAFT-Stereo recipe; it schedules over steps + 100).
+    Default: AdamW + linear one-cycle over ``total_steps + pad`` steps (the RAFT-Stereo recipe's
+    pad is 100; with 0 the lr reaches zero at the last step).
     ``optimizer="adam"`` takes Adam (weight_decay as its L2 term); ``schedule="crestereo"`` the
     CREStereo authors' per-epoch rule (:func:`crestereo_lr_factor`, ``epoch_steps`` steps an epoch).
     """
@@ -83,7 +90,7 @@ def make_optimizer(params, *, lr: float, weight_decay: float, total_steps: int,
             opt, lambda step: crestereo_lr_factor(step // epoch_steps + 1, n_epochs))
         return opt, sched
     sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=lr, total_steps=total_steps + 100, pct_start=pct_start,
+        opt, max_lr=lr, total_steps=total_steps + pad, pct_start=pct_start,
         cycle_momentum=False, anneal_strategy="linear")
     return opt, sched
 
@@ -388,7 +395,7 @@ RUN_FILES = RUN_MARKERS + ("best_student.json", "trainer_state.prev.pt")
 # the label-free stopping patience and selection tolerance (selftrain).
 RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row", "stop_patience", "select_tolerance")
 # Keys added after runs were saved without them: a saved config lacking one ran with this value.
-ADDED_KEYS = {"amp": "none", "max_nonfinite_in_a_row": 10, "compile_teacher": False}
+ADDED_KEYS = {"amp": "none", "max_nonfinite_in_a_row": 10, "compile_teacher": False, "schedule_pad": 100}
 
 
 def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
