@@ -206,15 +206,16 @@ def test_progress_lines_without_a_terminal():
         opt, sched = make_optimizer(model.parameters(), lr=1e-3, weight_decay=0.0, total_steps=5)
 
 
-@pytest.mark.parametrize("pad", [0, 100])
-def test_schedule_pad_sets_where_the_one_cycle_ends(pad):
+@pytest.mark.parametrize("steps,pct,pad", [(50, 0.1, 0), (50, 0.1, 100), (100, 0.01, 0)])
+def test_schedule_pad_sets_where_the_one_cycle_ends(steps, pct, pad):
     """The lr each step uses follows the linear one-cycle over steps + schedule_pad, computed here
     by hand: with 0 it reaches (about) zero at the last step, with 100 the last step still has
-    about (pad + 1) / (the anneal's length) of the peak."""
+    about (pad + 1) / (the anneal's length) of the peak. A warm-up that torch would end at step
+    0 (100 steps, pad 0, pct_start 0.01: a division by zero) takes the first step."""
     from cststereo.engine.trainer import OptimConfig
 
-    steps, peak = 50, 2.0
-    opt, sched = OptimConfig(lr=peak, pct_start=0.1, schedule_pad=pad).build_optimizer(
+    peak = 2.0
+    opt, sched = OptimConfig(lr=peak, pct_start=pct, schedule_pad=pad).build_optimizer(
         torch.nn.Linear(2, 1).parameters(), steps)
     used = []
     for _ in range(steps):
@@ -222,7 +223,7 @@ def test_schedule_pad_sets_where_the_one_cycle_ends(pad):
         opt.step()
         sched.step()
     total = steps + pad
-    up_end = 0.1 * total - 1  # torch's OneCycleLR: the warm-up phase ends at step pct_start * T - 1
+    up_end = max(pct * total, 2) - 1  # torch's OneCycleLR: the warm-up ends at step pct_start * T - 1
     lo_start, lo_end = peak / 25, peak / 25 / 1e4
     expect = [lo_start + (peak - lo_start) * t / up_end if t <= up_end
               else peak + (lo_end - peak) * (t - up_end) / (total - 1 - up_end) for t in range(steps)]

@@ -89,8 +89,13 @@ def make_optimizer(params, *, lr: float, weight_decay: float, total_steps: int,
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda step: crestereo_lr_factor(step // epoch_steps + 1, n_epochs))
         return opt, sched
+    total = max(total_steps + pad, 3)
+    # torch's warm-up phase ends at step pct_start * total - 1; at step 0 or before it divides by
+    # zero (e.g. 100 steps, pad 0, pct_start 0.01): then the warm-up takes the first step
+    if pct_start * total <= 1:
+        pct_start = 2.0 / total
     sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=lr, total_steps=total_steps + pad, pct_start=pct_start,
+        opt, max_lr=lr, total_steps=total, pct_start=pct_start,
         cycle_momentum=False, anneal_strategy="linear")
     return opt, sched
 
