@@ -310,3 +310,30 @@ def test_sgbm_anchors_with_the_teacher_on_the_crops(init_ckpt, monkeypatch):
         assert torch.all(seen["weight"][b][ok] == 0.6)
         assert torch.allclose(seen["weight"][b][~ok], crop_out.weight[0][~ok], atol=1e-6)
     assert 0.0 < logs["anchor_frac"] < 1.0
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_freeze_bn_keeps_the_students_batchnorm2d_statistics(freeze):
+    """freeze_bn=true: after a step in train mode every BatchNorm2d of the student is in eval
+    mode with its running statistics untouched, while the BatchNorm3d layers still move theirs
+    and the BatchNorm2d affine parameters still get gradients; false: BatchNorm2d statistics move."""
+    student = load_checkpoint("selective_igev_tiny-synth")
+    spec = DatasetSpec("synthetic", {"preset": "target_weak", "n": 2, "size": [64, 128], "seed": 5})
+    pool = StepBatches([spec.build(labels=False)], [1.0], batch_size=2, transform=None, seed=1, total_steps=1)
+    cfg = replace(_cfg("selective_igev_tiny-synth", freeze_bn=freeze), {"datasets": (spec,), "crop": (64, 128)})
+    fn = SelfTrainStep(student, EMATeacher(student, decay=0.5, every=2), pool, None, cfg, torch.device("cpu"))
+    bn2 = [m for m in student.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    bn3 = [m for m in student.modules() if isinstance(m, torch.nn.BatchNorm3d)]
+    assert bn2 and bn3
+    before2 = [m.running_mean.clone() for m in bn2]
+    before3 = [m.running_mean.clone() for m in bn3]
+    student.train()  # what the trainer does before each step
+    loss, _ = fn(0)
+    loss.backward()
+    moved2 = [not torch.equal(b, m.running_mean) for b, m in zip(before2, bn2)]
+    assert any(not torch.equal(b, m.running_mean) for b, m in zip(before3, bn3))
+    assert any(m.weight.grad is not None and m.weight.grad.abs().sum() > 0 for m in bn2)
+    if freeze:
+        assert not any(moved2) and not any(m.training for m in bn2)
+    else:
+        assert all(m.training for m in bn2) and sum(moved2) > len(bn2) // 2

@@ -24,6 +24,7 @@ from cststereo.engine.distributed import SINGLE, Dist, init_distributed
 from cststereo.engine.hooks import EMAHook, EveryN, JSONLLogger, ProgressBar, StopAfter
 from cststereo.engine.trainer import OptimConfig, Trainer, atomic_torch_save, fit_run, open_run, unwrap
 from cststereo.errors import ConfigError, InputError
+from cststereo.models.blocks import freeze_batchnorm2d
 from cststereo.selftrain.augment import StrongAugConfig, apply_params, sample_params
 from cststereo.selftrain.ema import EMATeacher, parse_every
 from cststereo.selftrain.teacher import FilterConfig, _cap_exceed_frac, teacher_pass
@@ -80,6 +81,11 @@ class SelfTrainConfig(OptimConfig):
     # pays with the teacher on the crops, whose sizes never change; docs/speed.md)
     compile_teacher: bool = False
     normalize: Literal["pixels", "weights"] = "pixels"
+    # keep the student's BatchNorm2d in eval mode (the IGEV / RAFT-Stereo authors' fine-tuning
+    # recipe: running statistics of the source domain kept, affine parameters trained; BatchNorm3d
+    # still trains); False: train-mode batch statistics of the unlabelled crops, which also move
+    # the running statistics towards them
+    freeze_bn: bool = False
     # models with an initial disparity (IGEV-Stereo / Selective-IGEV): weight of the same weighted
     # pseudo-label loss (smooth L1) on it, as the supervised recipe's init loss; 0 leaves it out
     init_loss_weight: float = 1.0
@@ -305,6 +311,8 @@ class SelfTrainStep:
     def __call__(self, step: int):
         from cststereo.losses import selftrain_loss
 
+        if self.cfg.freeze_bn:  # after the trainer's model.train()
+            freeze_batchnorm2d(unwrap(self.student))
         items = self._items(step)
         share = self.dist.share(len(items)) if self.dist.enabled else range(len(items))
         parts = [self._one(*items[b], step_generator(self.cfg.seed, step, salt=b + 1)) for b in share]

@@ -204,13 +204,14 @@ def supervised_step_fn(model, loader_iter, cfg: TrainConfig, device: torch.devic
     """The step function of plain supervised training: the next batch, sequence loss (``model``
     may be DDP-wrapped; the batch is then this rank's share, the loss that of the global batch)."""
     from cststereo.losses import init_disparity_loss, sequence_loss
+    from cststereo.models.blocks import freeze_batchnorm2d
 
     iters = cfg.train_iters or unwrap(model).train_iters
     autocast = cfg.autocast(device)
 
     def step_fn(step: int):
-        if cfg.freeze_bn:
-            model.freeze_bn()  # after the trainer's model.train()
+        if cfg.freeze_bn:  # after the trainer's model.train(); any model (DDP-wrapped too)
+            freeze_batchnorm2d(unwrap(model))
         batch = next(loader_iter)
         left, right = batch["left"].to(device), batch["right"].to(device)
         disp, valid = batch["disp"].to(device), batch["valid"].to(device)

@@ -135,6 +135,15 @@ def conv_rows_(conv: nn.Conv2d, x: torch.Tensor, chunk: int | None = None) -> to
     return x
 
 
+def freeze_batchnorm2d(module: nn.Module) -> None:
+    """Put every BatchNorm2d of ``module`` in eval mode (running statistics used and kept; the
+    affine parameters still train); BatchNorm3d layers keep training (the authors' ``freeze_bn``).
+    Call it after ``module.train()``."""
+    for m in module.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.eval()
+
+
 def init_encoder_weights(module: nn.Module) -> None:
     """Kaiming-normal (fan_out, relu) convs; norm scale 1, shift 0 (the authors' encoder init)."""
     for m in module.modules():

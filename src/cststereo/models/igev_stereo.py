@@ -21,7 +21,7 @@ from torch import nn
 
 from cststereo.errors import ConfigError, InputError
 from cststereo.models.base import StereoModel, unpad
-from cststereo.models.blocks import InstanceNorm2d, MultiBasicEncoder
+from cststereo.models.blocks import InstanceNorm2d, MultiBasicEncoder, freeze_batchnorm2d
 from cststereo.models.igev_blocks import (
     BasicConv,
     BasicConvIN,
@@ -122,9 +122,7 @@ class IGEVStereo(StereoModel):
 
     def freeze_bn(self) -> None:
         """Put every BatchNorm2d in eval mode; the BatchNorm3d layers keep training (the authors' recipe)."""
-        for m in self.modules():
-            if isinstance(m, nn.BatchNorm2d):
-                m.eval()
+        freeze_batchnorm2d(self)
 
     # ------------------------------------------------------------------ public API
     def forward(self, left, right, iters=None, disp_init=None, upsample_iters=None):

@@ -19,7 +19,7 @@ from torch import nn
 
 from cststereo.errors import ConfigError
 from cststereo.models.base import StereoModel, check_disp_init
-from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock, lean
+from cststereo.models.blocks import NORMS, BasicEncoder, MultiBasicEncoder, ResidualBlock, freeze_batchnorm2d, lean
 from cststereo.models.corr import CORR_IMPLEMENTATIONS
 from cststereo.models.registry import preset_builder, register_model
 from cststereo.models.update import BasicMultiUpdateBlock
@@ -115,9 +115,7 @@ class RAFTStereo(StereoModel):
 
     def freeze_bn(self) -> None:
         """Put every BatchNorm2d in eval mode (the authors' training recipe does this from step 0)."""
-        for m in self.modules():
-            if isinstance(m, nn.BatchNorm2d):
-                m.eval()
+        freeze_batchnorm2d(self)
 
     # ------------------------------------------------------------------ features
     def encode(self, image1: torch.Tensor, image2: torch.Tensor):
