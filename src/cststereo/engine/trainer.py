@@ -39,7 +39,7 @@ class OptimConfig:
     max_nonfinite_in_a_row: consecutive skipped (non-finite) steps after which the run stops.
     amp: ``bf16`` runs the trained model's forward pass under bf16 autocast (losses in float32).
     schedule_pad: the one-cycle schedule runs over ``steps + schedule_pad`` steps (the RAFT-Stereo
-    recipe's 100, negligible in a long run); the lr at the last step is then ``lr * schedule_pad /
+    recipe's 100, negligible in a long run); the lr at the last step is then about ``lr * schedule_pad /
     (steps + schedule_pad)``, half the peak in a 100-step run; 0 decays it to zero at the last step.
     """
 
