@@ -234,9 +234,12 @@ def test_schedule_pad_sets_where_the_one_cycle_ends(steps, pct, pad):
         assert used[-1] == pytest.approx(peak * (pad + 1) / (total - 1 - up_end), rel=0.02)
 
 
-def test_schedule_pad_must_not_be_negative():
+def test_schedule_pad_must_not_be_negative_nor_given_to_the_crestereo_schedule():
     from cststereo.engine.trainer import OptimConfig
     from cststereo.errors import ConfigError
 
     with pytest.raises(ConfigError, match="schedule_pad"):
         OptimConfig(schedule_pad=-1)
+    with pytest.raises(ConfigError, match="onecycle schedule only"):  # not silently ignored
+        make_optimizer(torch.nn.Linear(2, 1).parameters(), lr=1e-3, weight_decay=0.0, total_steps=10,
+                       schedule="crestereo", pad=0)

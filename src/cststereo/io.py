@@ -396,8 +396,7 @@ def read_disparity(path: PathLike, scale: float | None = None) -> tuple[np.ndarr
     disp = read_disparity_raw(path, scale)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(disp) & (disp > 0)
-    disp = np.where(valid, disp, np.float32(0)).astype(np.float32)
-    return disp, valid
+    return np.where(valid, disp, np.float32(0)), valid
 
 
 def read_disparity_raw(path: PathLike, scale: float | None = None) -> np.ndarray:

@@ -36,8 +36,9 @@ MAPS = ("disp", "weight", "w_rc", "w_ic", "w_soft")
 class SelfTrainConfig(OptimConfig):
     """Every ablation of the paper is a field: filters.mode (none|hard|soft), filters.filter
     (mrpcf|ipcf|both|lrc|dde), ema_every (K; "never" freezes the teacher) and ema_decay (lambda).
-    lr, weight_decay, pct_start, grad_clip, max_nonfinite_in_a_row and amp (bf16 autocast of the
-    student's forward pass; the teacher always runs in float32) come from OptimConfig.
+    lr, weight_decay, pct_start, grad_clip, max_nonfinite_in_a_row, amp (bf16 autocast of the
+    student's forward pass; the teacher always runs in float32) and schedule_pad come from
+    OptimConfig.
     ``batch_size`` is the global batch of a step (split over the ranks of a distributed run)."""
 
     init: str = "raft_stereo_tiny-synth"

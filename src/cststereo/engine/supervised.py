@@ -37,9 +37,9 @@ class AugmentConfig:
 
 @dataclass(frozen=True)
 class TrainConfig(OptimConfig):
-    """Supervised training; lr, weight_decay, pct_start, grad_clip, max_nonfinite_in_a_row and
-    amp come from :class:`cststereo.engine.trainer.OptimConfig`. ``batch_size`` is the global
-    batch of a step (split over the ranks of a distributed run)."""
+    """Supervised training; lr, weight_decay, pct_start, grad_clip, max_nonfinite_in_a_row, amp
+    and schedule_pad come from :class:`cststereo.engine.trainer.OptimConfig`. ``batch_size`` is
+    the global batch of a step (split over the ranks of a distributed run)."""
 
     model: str = "raft_stereo"
     model_kwargs: dict[str, Any] = field(default_factory=dict)

@@ -83,6 +83,9 @@ def make_optimizer(params, *, lr: float, weight_decay: float, total_steps: int,
     cls = torch.optim.AdamW if optimizer == "adamw" else torch.optim.Adam
     opt = cls(params, lr=lr, weight_decay=weight_decay, eps=eps)
     if schedule == "crestereo":
+        if pad != 100:
+            raise ConfigError(f"schedule_pad applies to the onecycle schedule only, not schedule=crestereo "
+                              f"(got {pad}); leave it at 100")
         if epoch_steps < 1:
             raise ConfigError(f"epoch_steps must be >= 1, got {epoch_steps}")
         n_epochs = total_steps / epoch_steps
