@@ -368,6 +368,28 @@ def test_real_selftrain_cli_few_steps(init_ckpt, tmp_path, capsys):
     assert cfg["datasets"][0]["kwargs"]["split"] == "train"
 
 
+
+@needs_real
+def test_real_preset_self_trains_with_anchors_at_two_scales(tmp_path, capsys):
+    """``--preset real`` (the shipped Selective-IGEV tiny, SGBM anchors) on real unlabelled
+    scenes at two scales, cut to one step: the run's checkpoint records the two datasets and the
+    anchors took part (anchored pixels in the step's crops)."""
+    pytest.importorskip("cv2")
+    from cststereo.cli import main
+
+    out = tmp_path / "real_preset"
+    rc = main(["selftrain", "--preset", "real", "--unlabelled", "folder", "--root", str(REAL), "--data", "split=test",
+               "--scale", "0.25", "0.125", "--out", str(out), "--no-progress", "--threads", "1",
+               "--set", "steps=1", "--set", "batch_size=2", "--set", "crop=[32,48]", "--set", "train_iters=2",
+               "--set", "filters.iters=2", "--set", "select_images=2", "--set", "select_every=1",
+               "--set", "save_every=1", "--set", "log_every=1"])
+    assert rc == 0, capsys.readouterr().err
+    meta = read_checkpoint_metadata(out / "best_student.safetensors")
+    cfg = meta["extra"]["selftrain_config"]
+    assert [d["kwargs"]["scale"] for d in cfg["datasets"]] == [0.25, 0.125] and cfg["anchor"] == "sgbm"
+    step = [r for r in map(json.loads, open(out / "log.jsonl")) if r.get("step") == 1 and "loss" in r]
+    assert step and 0 < step[0]["anchor_frac"] <= 1
+
 def test_small_images_are_enlarged_to_cover_the_crop():
     from cststereo.engine.selftrain import _cover_crop
     from cststereo.types import StereoSample

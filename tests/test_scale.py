@@ -175,3 +175,41 @@ def test_selftrain_scale_is_recorded_and_bad_values_are_refused(tmp_path, capsys
     assert main(["selftrain", "--preset", "tiny-target", "--scale", "0.5", "--out", str(tmp_path / "r2"),
                  "--print-config"]) == 1
     assert "none of the unlabelled datasets (synthetic) has a scale option" in capsys.readouterr().err
+
+
+def test_selftrain_several_scales_make_one_dataset_each(tmp_path, capsys):
+    def resolved(*extra):
+        assert main(["selftrain", *extra, "--out", str(tmp_path / "r"), "--print-config"]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    cfg = resolved("--init", "x.safetensors", "--unlabelled", "folder", "--root", "pairs", "--data", "split=train",
+                   "--scale", "0.5", "1")
+    assert [(d["name"], d["kwargs"], d["weight"]) for d in cfg["datasets"]] == [
+        ("folder", {"split": "train", "root": "pairs", "scale": 0.5}, 1.0),
+        ("folder", {"split": "train", "root": "pairs", "scale": 1.0}, 1.0)]
+    # a config's datasets: one copy per scale, the dataset's weight shared (relative weights kept)
+    conf = tmp_path / "c.json"
+    conf.write_text(json.dumps({"init": "x.safetensors", "datasets": [
+        {"name": "folder", "kwargs": {"root": "a"}, "weight": 2.0},
+        {"name": "synthetic", "kwargs": {"preset": "target_weak", "n": 2}, "weight": 1.0}]}))
+    cfg = resolved("--config", str(conf), "--scale", "0.5", "0.25")
+    assert [(d["name"], d["kwargs"].get("scale"), d["weight"]) for d in cfg["datasets"]] == [
+        ("folder", 0.5, 1.0), ("folder", 0.25, 1.0), ("synthetic", None, 1.0)]
+    # the same scale twice, or --data scale= that says otherwise, is refused
+    for extra in (["--scale", "0.5", "0.5"], ["--scale", "0.5", "1", "--data", "scale=0.5"]):
+        assert main(["selftrain", "--init", "x", "--unlabelled", "folder", "--root", "p", *extra,
+                     "--out", str(tmp_path / "r"), "--print-config"]) == 1
+    err = capsys.readouterr().err
+    assert "a scale is given twice" in err and "disagree" in err
+
+
+def test_real_preset_is_the_measured_recipe_and_needs_images(tmp_path, capsys):
+    assert main(["selftrain", "--preset", "real", "--out", str(tmp_path / "r"), "--print-config"]) == 1
+    assert "names no images to self-train on: give --unlabelled" in capsys.readouterr().err
+    assert main(["selftrain", "--preset", "real", "--unlabelled", "folder", "--root", "pairs", "--scale", "0.5", "1",
+                 "--set", "steps=300", "--out", str(tmp_path / "r"), "--print-config"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    # the recipe of docs/anchors.md (tuned on the real `train` split), --set on top of it
+    assert (cfg["init"], cfg["anchor"], cfg["lr"], cfg["strong_augment"], cfg["ema_every"], cfg["steps"]) == (
+        "selective_igev_tiny-synth", "sgbm", 3e-4, False, 20, 300)
+    assert [d["kwargs"]["scale"] for d in cfg["datasets"]] == [0.5, 1.0]

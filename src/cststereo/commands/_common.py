@@ -234,9 +234,11 @@ def _scale_value(text: str) -> float:
     return v
 
 
-def add_scale_arg(p: argparse.ArgumentParser, effect: str) -> None:
-    """The shared ``--scale S`` option; ``effect`` says what it means for this subcommand."""
-    p.add_argument("--scale", type=_scale_value, default=None, metavar="S", help=f"{SCALE_HELP}; {effect}")
+def add_scale_arg(p: argparse.ArgumentParser, effect: str, many: bool = False) -> None:
+    """The shared ``--scale S`` option; ``effect`` says what it means for this subcommand;
+    ``many``: one or more values (``--scale 0.5 1``, a list in ``args.scale``)."""
+    p.add_argument("--scale", type=_scale_value, default=None, metavar="S", nargs="+" if many else None,
+                   help=f"{SCALE_HELP}; {effect}")
 
 
 def checkpoint_facts(checkpoint: str) -> dict:

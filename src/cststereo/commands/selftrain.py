@@ -26,14 +26,24 @@ is refused unless --resume (continue it; alone it reads the saved config, --set 
 extends it) or --overwrite (start afresh). Ctrl-C names the last saved step and the command
 that resumes it.
 
+Presets (--preset NAME; any key still takes --set):
+  real         the recipe measured on real scenes (docs/anchors.md): selective_igev_tiny-synth,
+               SGBM anchors (needs opencv-python-headless), lr 3e-4 without strong augmentation,
+               K=20, 200 steps; give the images with --unlabelled (best at their size and half:
+               --scale 0.5 1)
+  tiny-target  CST on the synthetic weak-texture target from raft_stereo_tiny-synth (CPU minutes)
+  paper        the paper's recipe at full scale (RAFT-Stereo, a GPU job; give --init)
+
 Examples:
   cststereo selftrain --init raft_stereo_tiny-synth --unlabelled folder --root my_pairs \\
       --out runs/cst --set steps=500 --threads 2
+  cststereo selftrain --preset real --unlabelled folder --root my_pairs --scale 0.5 1 \\
+      --out runs/cst_real --threads 2
   cststereo selftrain --preset tiny-target --out runs/cst_synth --set filters.mode=hard
   cststereo selftrain --init raftstereo-sceneflow.pth --set model=raft_stereo \\
       --unlabelled holopix50k --root Holopix50k --set crop=[320,720] --out runs/holo
   torchrun --nproc_per_node 2 -m cststereo selftrain --preset tiny-target --out runs/cst2
-(the third with the authors' RAFT-Stereo weights; on a GPU add --device cuda; the last on 2
+(the fourth with the authors' RAFT-Stereo weights; on a GPU add --device cuda; the last on 2
 processes: batch_size is the global batch, see docs/distributed.md). The first writes
 runs/cst/best_student.safetensors, the checkpoint to use next (the run's last line says why).
 A killed run resumes exactly with --resume (a damaged last trainer state falls back to the
@@ -45,7 +55,7 @@ run stops after max_nonfinite_in_a_row (default 10) such steps in a row.
 def add_arguments(p) -> None:
     from cststereo.commands._common import add_run_args, add_runtime_args, add_scale_arg
 
-    p.add_argument("--preset", default=None, help="named recipe: tiny-target, paper")
+    p.add_argument("--preset", default=None, help="named recipe: real, tiny-target, paper (listed above)")
     p.add_argument("--config", default=None, help="JSON file with a full SelfTrainConfig")
     p.add_argument("--init", default=None, help="checkpoint to start teacher and student from")
     p.add_argument("--unlabelled", default=None, metavar="DATASET",
@@ -56,7 +66,10 @@ def add_arguments(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (dotted for nesting); repeatable")
     add_scale_arg(p, "sets the scale option of the unlabelled datasets (as --data scale=S); the "
-                     "checkpoints remember it (train_scale) and predict then uses it by default")
+                     "checkpoints remember it (train_scale) and predict then uses it by default. "
+                     "Several values (--scale 0.5 1) self-train on the images at each scale, one "
+                     "dataset per scale with equal weight (the checkpoints then record no single "
+                     "train_scale: predict uses 1 unless given --scale)", many=True)
     p.add_argument("--skip-bad", action="store_true",
                    help="leave out the unlabelled pairs that cannot be read (each named on stderr and counted; "
                         "sets skip_bad=true on the datasets, kept in the run's config)")
@@ -99,28 +112,34 @@ def run(args) -> int:
         overrides["device"] = C.saved_device(args.out)
     if args.init:
         overrides["init"] = args.init
+    scales = list(args.scale) if args.scale is not None else None
+    if scales is not None and len(set(scales)) < len(scales):
+        raise ConfigError(f"--scale {' '.join(f'{s:g}' for s in scales)}: a scale is given twice")
     if args.unlabelled:
         kw = parse_overrides(args.data)
         if args.root:
             kw["root"] = args.root
-        if args.scale is not None:
-            if "scale" in kw and float(kw["scale"]) != args.scale:
-                raise ConfigError(f"--scale {args.scale:g} and --data scale={kw['scale']} disagree; give one")
-            kw["scale"] = args.scale
-        overrides["datasets"] = [{"name": args.unlabelled, "kwargs": kw, "weight": 1.0}]
+        if scales is not None and "scale" in kw and [float(kw["scale"])] != scales:
+            raise ConfigError(f"--scale {' '.join(f'{s:g}' for s in scales)} and --data scale={kw['scale']} "
+                              "disagree; give one")
+        overrides["datasets"] = [{"name": args.unlabelled, "kwargs": {**kw, "scale": s} if s is not None else kw,
+                                  "weight": 1.0} for s in (scales or [None])]
         if args.preset:  # the preset's validation set belongs to its own data
             overrides.setdefault("val_dataset", None)
             overrides.setdefault("val_every", 0)
     elif args.data or args.root:
         raise ConfigError("--data and --root describe --unlabelled DATASET; give --unlabelled too")
+    if args.preset and not cfg.datasets and "datasets" not in overrides:
+        raise ConfigError(f"the preset {args.preset} names no images to self-train on: give --unlabelled "
+                          "DATASET (e.g. --unlabelled folder --root my_pairs)")
     if cfg is None:
         if "init" not in overrides or "datasets" not in overrides:
             raise ConfigError("give --init CHECKPOINT and --unlabelled DATASET (or --preset / --config, "
                               "or --resume alone to continue the run in --out)")
         cfg = ST.SelfTrainConfig()
     cfg = replace(cfg, overrides)
-    if args.scale is not None and not args.unlabelled:  # the datasets of --preset / --config / the run
-        cfg = replace(cfg, {"datasets": _with_scale(cfg.datasets, args.scale)})
+    if scales is not None and not args.unlabelled:  # the datasets of --preset / --config / the run
+        cfg = replace(cfg, {"datasets": _with_scale(cfg.datasets, scales)})
     if args.skip_bad:
         cfg = replace(cfg, {"datasets": [{"name": d.name, "kwargs": {**d.kwargs, "skip_bad": True},
                                           "weight": d.weight} for d in cfg.datasets]})
@@ -162,17 +181,20 @@ def run(args) -> int:
     return 0
 
 
-def _with_scale(datasets, scale: float) -> list[dict]:
-    """The unlabelled datasets with their ``scale`` option set to ``scale`` (where the reader has one)."""
+def _with_scale(datasets, scales: list[float]) -> list[dict]:
+    """The unlabelled datasets with their ``scale`` option set to each of ``scales`` (one copy per
+    scale, the weight shared equally, where the reader has the option; others kept as they are)."""
     from cststereo.data.registry import dataset_options
     from cststereo.errors import ConfigError
 
     out, took = [], False
     for d in datasets:
-        kw = dict(d.kwargs)
-        if "scale" in dataset_options(d.name):
-            kw["scale"], took = scale, True
-        out.append({"name": d.name, "kwargs": kw, "weight": d.weight})
+        if "scale" not in dataset_options(d.name):
+            out.append({"name": d.name, "kwargs": dict(d.kwargs), "weight": d.weight})
+            continue
+        took = True
+        out.extend({"name": d.name, "kwargs": {**d.kwargs, "scale": s}, "weight": d.weight / len(scales)}
+                   for s in scales)
     if not took:
         names = ", ".join(sorted({d.name for d in datasets})) or "none"
         raise ConfigError(f"--scale: none of the unlabelled datasets ({names}) has a scale option")
