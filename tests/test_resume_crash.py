@@ -148,6 +148,27 @@ def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
         check_resume_config(tmp_path, to_dict(replace(SelfTrainConfig(init="x"), {"amp": "bf16"})))
 
 
+
+def test_resume_alone_gives_a_key_the_saved_run_lacks_the_value_it_ran_with(tmp_path, monkeypatch):
+    """``--resume`` without a recipe rebuilds the saved config: a key added after the run was saved
+    takes the value such runs ran with (ADDED_KEYS), not today's default, so that changing a
+    default never makes an old run refuse to resume or resume with another recipe."""
+    from cststereo.commands._common import resume_alone_config
+    from cststereo.config import to_dict
+    from cststereo.engine import trainer
+    from cststereo.engine.selftrain import SelfTrainConfig
+    from cststereo.engine.trainer import check_resume_config
+
+    saved = {k: v for k, v in to_dict(SelfTrainConfig(init="x")).items() if k not in ("schedule_pad", "freeze_bn")}
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    # pretend such runs ran with values other than today's defaults (100, False)
+    monkeypatch.setitem(trainer.ADDED_KEYS, "schedule_pad", 7)
+    monkeypatch.setitem(trainer.ADDED_KEYS, "freeze_bn", True)
+    cfg = resume_alone_config(SelfTrainConfig, str(tmp_path))
+    assert (cfg.schedule_pad, cfg.freeze_bn) == (7, True)
+    check_resume_config(tmp_path, to_dict(cfg))  # and the resume check accepts it
+
+
 def test_resume_of_a_state_saved_before_it_held_the_weights(tmp_path, reference, capsys):
     """Trainer states of older runs (no weights, selector or counters inside) resume from the
     exported student.safetensors and best_student.json as before, to the same numbers."""

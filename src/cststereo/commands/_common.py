@@ -103,15 +103,23 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
 
 
 def resume_alone_config(cls, out: str):
-    """The config saved in ``out/config.json`` as a ``cls`` (for a ``--resume`` without a recipe)."""
+    """The config saved in ``out/config.json`` as a ``cls`` (for a ``--resume`` without a recipe).
+    A key the saved config lacks (the run predates it) takes the value such runs ran with
+    (``trainer.ADDED_KEYS``), not today's default, which may differ."""
+    import dataclasses
     from pathlib import Path
 
     from cststereo.config import from_dict
+    from cststereo.engine.trainer import ADDED_KEYS
 
     path = Path(out) / "config.json"
     if not path.is_file():
         raise ConfigError(f"--resume: {out} holds no run (no config.json); start one without --resume")
-    return from_dict(cls, json.loads(path.read_text()))
+    saved = json.loads(path.read_text())
+    if isinstance(saved, dict):
+        fields = {f.name for f in dataclasses.fields(cls)}
+        saved = {**{k: v for k, v in ADDED_KEYS.items() if k in fields and k not in saved}, **saved}
+    return from_dict(cls, saved)
 
 
 def saved_device(out: str) -> str | None:
