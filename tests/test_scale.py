@@ -210,6 +210,6 @@ def test_real_preset_is_the_measured_recipe_and_needs_images(tmp_path, capsys):
                  "--set", "steps=300", "--out", str(tmp_path / "r"), "--print-config"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     # the recipe of docs/anchors.md (tuned on the real `train` split), --set on top of it
-    assert (cfg["init"], cfg["anchor"], cfg["lr"], cfg["strong_augment"], cfg["ema_every"], cfg["steps"]) == (
-        "selective_igev_tiny-synth", "sgbm", 3e-4, False, 20, 300)
+    assert (cfg["init"], cfg["anchor"], cfg["lr"], cfg["strong_augment"], cfg["freeze_bn"], cfg["ema_every"],
+            cfg["steps"]) == ("selective_igev_tiny-synth", "sgbm", 3e-4, False, True, 20, 300)
     assert [d["kwargs"]["scale"] for d in cfg["datasets"]] == [0.5, 1.0]

@@ -589,11 +589,11 @@ PRESETS: dict[str, SelfTrainConfig] = {
     # The recipe measured on real scenes (docs/anchors.md; the datasets come from --unlabelled,
     # best at the images' own size and half of it: --scale 0.5 1): the shipped Selective-IGEV
     # tiny, OpenCV SGBM's checked disparities as anchors, lr 3e-4 without strong augmentation of
-    # the student's input (chosen on the real `train` split), K=20, 200 steps, the label-free
-    # selection every 25 steps.
+    # the student's input, its BatchNorm2d frozen (all three chosen on the real `train` split),
+    # K=20, 200 steps, the label-free selection every 25 steps.
     "real": SelfTrainConfig(
-        init="selective_igev_tiny-synth", anchor="sgbm", lr=3e-4, strong_augment=False, batch_size=4,
-        crop=(96, 192), steps=200, ema_every=20, ema_decay=0.99, select_every=25, save_every=25,
+        init="selective_igev_tiny-synth", anchor="sgbm", lr=3e-4, strong_augment=False, freeze_bn=True,
+        batch_size=4, crop=(96, 192), steps=200, ema_every=20, ema_decay=0.99, select_every=25, save_every=25,
     ),
     # The paper's recipe at full scale (a GPU job): K=100, lambda=0.99, lr 1e-4.
     "paper": SelfTrainConfig(init="", model="raft_stereo", batch_size=8, crop=(320, 720), steps=50_000,
