@@ -29,8 +29,8 @@ that resumes it.
 Presets (--preset NAME; any key still takes --set):
   real         the recipe measured on real scenes (docs/anchors.md): selective_igev_tiny-synth,
                SGBM anchors (needs opencv-python-headless), lr 3e-4 without strong augmentation,
-               BatchNorm2d frozen, K=20, 200 steps; give the images with --unlabelled (best at their size and half:
-               --scale 0.5 1)
+               BatchNorm2d frozen, K=20, 200 steps; give the images with --unlabelled (best at
+               their size and half: --scale 0.5 1)
   tiny-target  CST on the synthetic weak-texture target from raft_stereo_tiny-synth (CPU minutes)
   paper        the paper's recipe at full scale (RAFT-Stereo, a GPU job; give --init)
 
