@@ -368,7 +368,6 @@ def test_real_selftrain_cli_few_steps(init_ckpt, tmp_path, capsys):
     assert cfg["datasets"][0]["kwargs"]["split"] == "train"
 
 
-
 @needs_real
 def test_real_preset_self_trains_with_anchors_at_two_scales(tmp_path, capsys):
     """``--preset real`` (the shipped Selective-IGEV tiny, SGBM anchors) on real unlabelled
@@ -389,6 +388,7 @@ def test_real_preset_self_trains_with_anchors_at_two_scales(tmp_path, capsys):
     assert [d["kwargs"]["scale"] for d in cfg["datasets"]] == [0.25, 0.125] and cfg["anchor"] == "sgbm"
     step = [r for r in map(json.loads, open(out / "log.jsonl")) if r.get("step") == 1 and "loss" in r]
     assert step and 0 < step[0]["anchor_frac"] <= 1
+
 
 def test_small_images_are_enlarged_to_cover_the_crop():
     from cststereo.engine.selftrain import _cover_crop

@@ -148,7 +148,6 @@ def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
         check_resume_config(tmp_path, to_dict(replace(SelfTrainConfig(init="x"), {"amp": "bf16"})))
 
 
-
 def test_resume_alone_gives_a_key_the_saved_run_lacks_the_value_it_ran_with(tmp_path, monkeypatch):
     """``--resume`` without a recipe rebuilds the saved config: a key added after the run was saved
     takes the value such runs ran with (ADDED_KEYS), not today's default, so that changing a

@@ -113,15 +113,15 @@ def run(args) -> int:
     if args.init:
         overrides["init"] = args.init
     scales = list(args.scale) if args.scale is not None else None
+    shown = "--scale " + " ".join(f"{s:g}" for s in scales or ())
     if scales is not None and len(set(scales)) < len(scales):
-        raise ConfigError(f"--scale {' '.join(f'{s:g}' for s in scales)}: a scale is given twice")
+        raise ConfigError(f"{shown}: a scale is given twice")
     if args.unlabelled:
         kw = parse_overrides(args.data)
         if args.root:
             kw["root"] = args.root
         if scales is not None and "scale" in kw and [float(kw["scale"])] != scales:
-            raise ConfigError(f"--scale {' '.join(f'{s:g}' for s in scales)} and --data scale={kw['scale']} "
-                              "disagree; give one")
+            raise ConfigError(f"{shown} and --data scale={kw['scale']} disagree; give one")
         overrides["datasets"] = [{"name": args.unlabelled, "kwargs": {**kw, "scale": s} if s is not None else kw,
                                   "weight": 1.0} for s in (scales or [None])]
         if args.preset:  # the preset's validation set belongs to its own data
