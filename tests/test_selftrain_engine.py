@@ -337,3 +337,43 @@ def test_freeze_bn_keeps_the_students_batchnorm2d_statistics(freeze):
         assert not any(moved2) and not any(m.training for m in bn2)
     else:
         assert all(m.training for m in bn2) and sum(moved2) > len(bn2) // 2
+
+
+def test_in_view_marks_matches_inside_the_right_view():
+    """in_view: a left pixel at column c with disparity d has its match at c - d; 1 where that is
+    >= 0, 0 left of the view and where the disparity is not finite."""
+    from cststereo.engine.selftrain import in_view
+
+    disp = torch.tensor([[[0.0, 1.5, 2.0, 3.5, float("nan"), 5.0]]])
+    assert in_view(disp).tolist() == [[[1.0, 0.0, 1.0, 0.0, 0.0, 1.0]]]
+
+
+def test_mask_out_of_view_zeroes_the_weight_left_of_the_right_crop(init_ckpt, monkeypatch):
+    """mask_out_of_view=true: the loss gets the same targets as without it and the same weights,
+    except 0 on the crop pixels whose target disparity exceeds their column (their match lies
+    outside the right crop the student sees); the loss changes accordingly. With SGBM anchors,
+    whose weight does not fall there as w_soft's does."""
+    pytest.importorskip("cv2")
+    import cststereo.losses as losses
+
+    ds = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [64, 128], "seed": 3})
+    seen = []
+    real_loss = losses.selftrain_loss
+    monkeypatch.setattr(losses, "selftrain_loss",
+                        lambda d, t, w, **k: seen.append((t.clone(), w.clone())) or real_loss(d, t, w, **k))
+    out = []
+    for mask in (False, True):
+        student = load_checkpoint(init_ckpt)
+        cfg = _cfg(init_ckpt, mask_out_of_view=mask, anchor="sgbm", crop=[48, 96], strong_augment=False,
+                   datasets=(ds,))
+        pool = StepBatches([ds.build(labels=False)], [1.0], batch_size=2, transform=None, seed=1, total_steps=1)
+        fn = SelfTrainStep(student, EMATeacher(student, every=2), pool, None, cfg, torch.device("cpu"))
+        out.append(float(fn(0)[0]))
+    (t0, w0), (t1, w1) = seen
+    assert torch.equal(t0, t1)
+    cols = torch.arange(96.0).expand_as(t0)
+    out_of_view = cols < t0
+    assert 0.005 < float(out_of_view.float().mean()) < 0.5  # the teacher predicts some beyond the column
+    assert torch.all(w1[out_of_view] == 0)
+    assert torch.equal(w1[~out_of_view], w0[~out_of_view])
+    assert float(w0[out_of_view].sum()) > 0 and out[0] != out[1]

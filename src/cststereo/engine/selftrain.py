@@ -99,6 +99,10 @@ class SelfTrainConfig(OptimConfig):
     # with anchors, select=unsupervised also counts the share of the anchored pixels of its images
     # where the student disagrees with the anchor (selection.py; False: the photometric score alone)
     select_anchors: bool = True
+    # weight 0 for the crops' pixels whose label puts their match left of the right crop (column
+    # < label disparity): the student sees no match for them in its input, only the teacher (on
+    # the full image) or SGBM did; False: they count as every other pixel (the paper's loss)
+    mask_out_of_view: bool = False
     seed: int = 0
     save_every: int = 500
     log_every: int = 10
@@ -212,6 +216,14 @@ def full_prediction(model, left: torch.Tensor, right: torch.Tensor, device, iter
     with teacher_mode(model, torch.device(device).type):
         out = _run(model, left[None].to(device).float(), right[None].to(device).float(), iters, keep=1)
     return out.disp[0].float()
+
+
+def in_view(disp: torch.Tensor) -> torch.Tensor:
+    """1 where a left pixel's match under ``disp`` (...,H,W, left view) lies inside the right
+    view of the same width (column - disparity >= 0), else 0; non-finite disparities count as
+    out of view."""
+    cols = torch.arange(disp.shape[-1], device=disp.device, dtype=disp.dtype)
+    return (cols - disp >= 0).to(disp.dtype)
 
 
 def sgbm_anchor(left: torch.Tensor, right: torch.Tensor, max_disp: float) -> torch.Tensor:
@@ -332,6 +344,8 @@ class SelfTrainStep:
                 valid = valid.to(self.device)
                 target[b] = torch.where(valid, gt.to(self.device), target[b])
                 weight[b] = torch.where(valid, torch.ones_like(weight[b]), weight[b])
+        if self.cfg.mask_out_of_view:
+            weight = weight * in_view(target)
         if self.cfg.strong_augment:  # the draws of the global batch, this rank's positions
             params = sample_params(len(items), left.shape[-2], left.shape[-1], self.cfg.augment,
                                    step_generator(self.cfg.seed, step, salt=9973))
