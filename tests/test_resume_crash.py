@@ -124,8 +124,8 @@ def test_corrupt_last_state_falls_back_to_previous_with_a_warning(tmp_path, refe
 def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
     """config.json of runs saved before amp / max_nonfinite_in_a_row / compile_teacher /
     select_tolerance / schedule_pad / freeze_bn / mask_out_of_view existed still resumes
-    (select_tolerance and
-    max_nonfinite_in_a_row with any value now, the others with their old behaviour only)."""
+    (select_tolerance and max_nonfinite_in_a_row with any value now, the others with their old
+    behaviour only)."""
     from cststereo.config import replace, to_dict
     from cststereo.engine.selftrain import SelfTrainConfig
     from cststereo.engine.trainer import check_resume_config
