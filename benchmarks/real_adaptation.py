@@ -255,7 +255,8 @@ def main() -> None:
     ap.add_argument("--train-scale", type=float, nargs="+", default=[0.5],
                     help="scale(s) of the unlabelled images (several: one dataset each, equal weight)")
     ap.add_argument("--lr", type=float, default=1e-4)
-    ap.add_argument("--ema-every", type=int, default=20)
+    ap.add_argument("--ema-every", type=lambda v: "never" if v.strip().lower() == "never" else int(v), default=20,
+                    help="K, student steps between teacher updates, or 'never' (a frozen teacher)")
     ap.add_argument("--ema-decay", type=float, default=0.99)
     ap.add_argument("--select-images", type=int, default=8)
     ap.add_argument("--source-per-batch", type=int, default=0,
