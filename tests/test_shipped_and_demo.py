@@ -188,3 +188,26 @@ def test_demo_anchor_resolution(monkeypatch):
         demo.resolve_anchor(replace(user, {"anchor": "sgbm"}))
     monkeypatch.setattr(baselines, "have_opencv", lambda: True)
     assert demo.resolve_anchor(user)[0] == "sgbm"
+
+
+def test_evaluate_scores_given_predictions_as_it_scores_the_model():
+    """evaluate(predictions=...) scores an earlier call's kept predictions without the model: the
+    same tables as running the model, also for the SGBM hybrid (what the demo's hybrid row uses);
+    a missing or mis-sized prediction is refused by name."""
+    from cststereo.errors import InputError
+
+    ds = build_dataset("synthetic", preset="source", n=2, size=(48, 96), seed=7)
+    model = load_checkpoint(SHIPPED)
+    ran = evaluate(model, ds, benchmark=None, progress=False, keep_predictions=True)
+    given = evaluate(None, ds, benchmark=None, progress=False, predictions=ran["predictions"])
+    assert given["tables"] == ran["tables"] and given["seconds_per_image"] == 0
+    if baselines.have_opencv():
+        fused = evaluate(model, ds, benchmark=None, progress=False, fuse_sgbm=True)
+        again = evaluate(None, ds, benchmark=None, progress=False, fuse_sgbm=True, predictions=ran["predictions"])
+        assert again["tables"] == fused["tables"] and again["sgbm_share"] == fused["sgbm_share"]
+        assert again["tables"] != ran["tables"]
+    first, second = ran["predictions"]
+    with pytest.raises(InputError, match=f"no prediction given for sample '{second}'"):
+        evaluate(None, ds, progress=False, predictions={first: ran["predictions"][first]})
+    with pytest.raises(InputError, match=f"the prediction given for '{first}' is \\(48, 95\\)"):
+        evaluate(None, ds, progress=False, predictions={k: v[:, :-1] for k, v in ran["predictions"].items()})

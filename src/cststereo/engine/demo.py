@@ -153,10 +153,13 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     first_pred: dict[str, np.ndarray] = {}  # tag -> prediction of the main set's first pair
     per_scene: dict[str, dict[str, dict[str, float]]] = {}  # set -> model -> scene -> EPE
 
+    kept: dict[str, dict[str, dict[str, np.ndarray]]] = {}  # tag -> set -> scene -> prediction
+
     def score(m, tag: str) -> dict[str, dict]:
         res: dict[str, dict] = {}
         for key, ds in evals.items():
             r = evaluate(m, ds, benchmark=None, device=cfg.device, progress=False, keep_predictions=True)
+            kept.setdefault(tag, {})[key] = r["predictions"]
             res[key] = _metrics(r["tables"]["all"])
             per_scene.setdefault(key, {})[tag] = {row["name"]: row["all"]["epe"] for row in r["per_image"]}
             for name, pred in r["predictions"].items():
@@ -202,8 +205,9 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     after_teacher = score(load_checkpoint(paths["teacher"], device=cfg.device), "after_teacher")
     after_fused = {}
     if sgbm:  # the hybrid of `predict --fuse-sgbm` with the chosen student (SGBM searched from its
-        for key, ds in evals.items():  # prediction, no label read), where SGBM is shown
-            r = evaluate(chosen, ds, benchmark=None, device=cfg.device, progress=False, fuse_sgbm=True)
+        for key, ds in evals.items():  # prediction, no label read), where SGBM is shown; the
+            r = evaluate(None, ds, benchmark=None, progress=False, fuse_sgbm=True,  # student's
+                         predictions=kept["after"][key])  # predictions scored above, not re-run
             after_fused[key] = {**_metrics(r["tables"]["all"]), "sgbm_share": r["sgbm_share"]}
             per_scene[key]["after_fused"] = {row["name"]: row["all"]["epe"] for row in r["per_image"]}
     unchanged = best["step"] == 0

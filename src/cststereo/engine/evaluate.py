@@ -105,11 +105,26 @@ def _aggregate(name: str, rows: list[dict], benchmark: str | None) -> dict:
     return M.aggregate(rows, "per_image")
 
 
+def _given(predictions: dict[str, np.ndarray], name: str, size: tuple[int, int]) -> np.ndarray:
+    if name not in predictions:
+        raise InputError(f"no prediction given for sample {name!r} (given: {len(predictions)} "
+                         "predictions); pass one per sample of the dataset")
+    pred = np.asarray(predictions[name], np.float32)
+    if pred.shape != size:
+        raise InputError(f"the prediction given for {name!r} is {pred.shape}, its ground truth {size}")
+    return pred
+
+
 def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: str | None = "auto",
              max_disp: float | None = None, device: torch.device | str = "cpu", progress: bool = True,
              limit: int | None = None, keep_predictions: bool = False, scale: float = 1.0,
-             max_trained_disp: float | None = None, fuse_sgbm: bool = False) -> dict[str, Any]:
+             max_trained_disp: float | None = None, fuse_sgbm: bool = False,
+             predictions: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Evaluate ``model`` on every labelled sample of ``dataset``.
+
+    ``predictions``: score these (sample name -> H,W disparity at the dataset's size, e.g. an
+    earlier call's ``keep_predictions`` output) instead of running ``model`` (which may be None);
+    every sample needs one, and ``seconds_per_image`` is then 0.
 
     ``fuse_sgbm``: score the hybrid of ``predict --fuse-sgbm`` (:func:`cststereo.baselines.fuse_sgbm`,
     SGBM searched from the prediction, no label read; ``"sgbm_share"`` per image and in the result).
@@ -144,16 +159,19 @@ def evaluate(model, dataset: Iterable, *, iters: int | None = None, benchmark: s
             raise InputError(f"sample {sample.name or i} has no ground truth: evaluate needs a labelled dataset")
         if chosen is None:
             chosen = DEFAULT_BENCHMARK.get(sample.dataset) if benchmark == "auto" else benchmark
-        t0 = time.perf_counter()
-        out = predict(model, sample.left[None].to(device), sample.right[None].to(device), iters=iters,
-                      scale=scale)
-        elapsed += time.perf_counter() - t0
-        if max_trained_disp is not None:
-            work = out.aux.get("disp_work", out.disp)
-            n_beyond += int((work > max_trained_disp).sum())
-            n_pixels += work.numel()
-        pred = out.disp[0, 0].float().cpu().numpy()
         row = {"name": sample.name or str(i)}
+        if predictions is not None:
+            pred = _given(predictions, row["name"], tuple(sample.disp.shape[-2:]))
+        else:
+            t0 = time.perf_counter()
+            out = predict(model, sample.left[None].to(device), sample.right[None].to(device), iters=iters,
+                          scale=scale)
+            elapsed += time.perf_counter() - t0
+            if max_trained_disp is not None:
+                work = out.aux.get("disp_work", out.disp)
+                n_beyond += int((work > max_trained_disp).sum())
+                n_pixels += work.numel()
+            pred = out.disp[0, 0].float().cpu().numpy()
         if fuse_sgbm:
             pred, took = fuse(pred, sample.left, sample.right)  # SGBM's range from this prediction
             row["sgbm_share"] = float(took.mean())
