@@ -11,9 +11,12 @@ Measured here, interleaved where possible, raft_stereo_tiny, batch 4 crops of 96
 * one full-image teacher pass (scales 1.5/1/0.75, 12 iterations) per image size;
 * the cache misses per step, counted exactly by replaying the sampler's draws (the images a
   step draws depend only on seed and step) over ``--steps`` steps with an EMA update every K.
-Amortised full-image step = hit step + misses per step x pass time.
+Amortised full-image step = hit step + misses per step x pass time. With ``--teacher-max-pixels
+N`` also the full-image teacher bounded to N pixels (``--set teacher_max_pixels=N``: a larger
+image is shrunk for its teacher pass), whose pass, and so whose step, stops growing with the size.
 
     python benchmarks/selftrain_data_scaling.py --threads 2 --ema-every 10
+    python benchmarks/selftrain_data_scaling.py --threads 2 --ema-every 10 --teacher-max-pixels 100000
 """
 from __future__ import annotations
 
@@ -63,6 +66,8 @@ def main() -> None:
     ap.add_argument("--counts", default="1,11,50", help="numbers of unlabelled images")
     ap.add_argument("--steps", type=int, default=1000, help="steps replayed to count the cache misses")
     ap.add_argument("--ema-every", type=int, default=10, help="K (the demo uses 10, selftrain's default 100)")
+    ap.add_argument("--teacher-max-pixels", type=int, default=0,
+                    help="also time the full-image teacher bounded to this many pixels (0: not)")
     add_clock_argument(ap)
     args = ap.parse_args()
     set_clock(args.clock)
@@ -88,27 +93,34 @@ def main() -> None:
             times[k].append(one(fns[k], rep + 1))
     hit, crop = (statistics.median(times[k]) for k in ("cst_cache_on", "cst_crop_teacher"))
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
-    passes = {}
+    passes, bounded = {}, {}
     for size in sizes:
         s = SyntheticStereo("target_weak", n=1, size=size, seed=2, labels=False)[0]
-        ts = []
-        for r in range(2):
-            labeller._cache.clear()
-            t0 = now()
-            labeller(("size", size, r), s.left, s.right)
-            ts.append(now() - t0)
-        passes[size] = min(ts)
+        runs = ((0, passes), (args.teacher_max_pixels, bounded)) if args.teacher_max_pixels else ((0, passes),)
+        for bound, into in runs:
+            labeller.max_pixels = bound
+            ts = []
+            for r in range(2):
+                labeller._cache.clear()
+                t0 = now()
+                labeller(("size", size, r), s.left, s.right)
+                ts.append(now() - t0)
+            into[size] = min(ts)
+        labeller.max_pixels = 0
     print(f"raft_stereo_tiny, batch 4, crops 96x192, K={args.ema_every}, threads {args.threads}, "
           f"commit {git_commit()}, torch {torch.__version__}")
     print(f"CST step on a cache hit {hit:.3f} s; CST step with the teacher on the crops {crop:.3f} s "
           f"(any number and size of images)")
     print(f"{'images':>14s}{'count':>7s}{'pass s':>8s}{'misses/step':>13s}{'full+cache s/step':>19s}"
-          f"{'crop teacher s/step':>21s}")
+          f"{'crop teacher s/step':>21s}" + (f"{'bounded pass s':>16s}{'bounded s/step':>16s}" if bounded else ""))
     for size in sizes:
         for n in (int(c) for c in args.counts.split(",")):
             m = misses_per_step(n, 4, args.steps, args.ema_every)
+            extra = f"{bounded[size]:16.2f}{hit + m * bounded[size]:16.2f}" if bounded else ""
             print(f"{size[1]:>9d}x{size[0]:<4d}{n:7d}{passes[size]:8.2f}{m:13.3f}{hit + m * passes[size]:19.2f}"
-                  f"{crop:21.2f}")
+                  f"{crop:21.2f}{extra}")
+    if bounded:
+        print(f"bounded: the full-image teacher with teacher_max_pixels={args.teacher_max_pixels}")
 
 
 if __name__ == "__main__":

@@ -376,3 +376,53 @@ def test_mask_out_of_view_zeroes_the_weight_left_of_the_right_crop(init_ckpt, mo
     assert torch.all(w1[out_of_view] == 0)
     assert torch.equal(w1[~out_of_view], w0[~out_of_view])
     assert float(w0[out_of_view].sum()) > 0 and out[0] != out[1]
+
+
+def test_bounded_size_keeps_the_aspect_under_the_bound():
+    from cststereo.engine.selftrain import bounded_size
+
+    assert bounded_size(375, 1242, 0) == (375, 1242) and bounded_size(64, 128, 8192) == (64, 128)
+    for h, w, bound in ((375, 1242, 100_000), (375, 450, 50_000), (1000, 1000, 4096)):
+        bh, bw = bounded_size(h, w, bound)
+        assert bh * bw <= bound and (bh + 1) * (bw + 1) > bound  # as large as the bound allows
+        assert abs(bw / bh - w / h) < w / h * 2 / min(bh, bw)  # aspect kept to the pixel
+
+
+def test_teacher_max_pixels_bounds_the_teachers_input_and_scales_its_labels(init_ckpt, monkeypatch):
+    """teacher_max_pixels: a full image larger than the bound reaches the teacher shrunk to at most
+    that many pixels; its labels come back at the image's size with disparities in the image's
+    pixels (the shipped model's labels keep the ground truth's scale: without the width ratio they
+    would be half of it); an image within the bound gets exactly the unbounded labels; bad bounds
+    are refused."""
+    import cststereo.engine.selftrain as st
+    from cststereo.errors import ConfigError
+
+    s = DatasetSpec("synthetic", {"preset": "source", "n": 1, "size": [128, 256], "seed": 7}).build()[0]
+    teacher = EMATeacher(load_checkpoint("raft_stereo_tiny-synth"), every=2)
+    cfg = FilterConfig(iters=6)
+    sizes = []
+    real = st.teacher_pass
+    monkeypatch.setattr(st, "teacher_pass", lambda m, l, r, c: sizes.append(tuple(l.shape[-2:])) or real(m, l, r, c))
+    plain = st.PseudoLabeller(teacher, cfg, torch.device("cpu"))(("u", 0, 0), s.left, s.right)
+    within = st.PseudoLabeller(teacher, cfg, torch.device("cpu"), max_pixels=128 * 256)(("u", 0, 0), s.left, s.right)
+    quarter = st.PseudoLabeller(teacher, cfg, torch.device("cpu"), max_pixels=128 * 256 // 4)
+    bounded = quarter(("u", 0, 0), s.left, s.right)
+    assert sizes == [(128, 256), (128, 256), (64, 128)]
+    assert all(torch.equal(within[k], plain[k]) for k in plain)
+    assert set(bounded) == set(plain) and all(v.shape == (1, 128, 256) for v in bounded.values())
+    gt, ok = s.disp, s.valid
+    assert 3 < float(gt[ok].median())  # disparities large enough for a missing factor 2 to show
+    epe_plain = float((plain["disp"] - gt)[ok].abs().mean())
+    epe_bounded = float((bounded["disp"] - gt)[ok].abs().mean())
+    assert epe_bounded < 3 * epe_plain  # coarser labels (half the resolution), not wrong ones
+    ratio = float(bounded["disp"][ok].median() / gt[ok].median())
+    assert 0.85 < ratio < 1.15
+    for k in ("weight", "w_soft"):  # lower at the coarser size (measured 0.15 against 0.66), not gone
+        assert 0 <= float(bounded[k].min()) and float(bounded[k].max()) <= 1 and float(bounded[k].mean()) > 0.02
+    for bad in (-1, 100):
+        with pytest.raises(ConfigError, match="teacher_max_pixels"):
+            SelfTrainConfig(init="x", teacher_max_pixels=bad)
+    student = load_checkpoint(init_ckpt)
+    fn = SelfTrainStep(student, EMATeacher(student), None, None, _cfg(init_ckpt, teacher_max_pixels=5000),
+                       torch.device("cpu"))
+    assert fn.labeller.max_pixels == 5000  # the config key reaches the labeller

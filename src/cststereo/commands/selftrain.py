@@ -13,6 +13,8 @@ Every ablation of the paper is a config value (use --set):
   filters.mode=none|hard|soft        filters.filter=both|mrpcf|ipcf|lrc|dde
   ema_every=K (or "never")           ema_decay=lambda
   filters.scales=[1.5,1,0.75]        cache=true|false   teacher_input=full|crop
+  teacher_max_pixels=N (full-image teacher on images shrunk to at most N pixels; 0: off; coarser
+  labels, a bounded cost per cache refill whatever the images' size, docs/method.md)
   cheaper teacher (options that change the labels, docs/method.md): filters.iters=8
   (fewer teacher iterations), filters.ipcf_res=low (IPCF from the low-resolution iterations);
   one that changes them only by rounding: compile_teacher=true (torch.compile, minutes of

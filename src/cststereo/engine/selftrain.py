@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
+import torch.nn.functional as F
 
 from cststereo.baselines import range_from_prediction as anchor_range  # SGBM's range from a prediction
 from cststereo.config import replace, to_dict
@@ -27,7 +29,7 @@ from cststereo.errors import ConfigError, InputError
 from cststereo.models.blocks import freeze_batchnorm2d
 from cststereo.selftrain.augment import StrongAugConfig, apply_params, sample_params
 from cststereo.selftrain.ema import EMATeacher, parse_every
-from cststereo.selftrain.teacher import FilterConfig, _cap_exceed_frac, teacher_pass
+from cststereo.selftrain.teacher import WEIGHT_FLOOR, FilterConfig, _cap_exceed_frac, resize_image, teacher_pass
 
 MAPS = ("disp", "weight", "w_rc", "w_ic", "w_soft")
 
@@ -77,6 +79,11 @@ class SelfTrainConfig(OptimConfig):
     augment: StrongAugConfig = StrongAugConfig()
     cache: bool = True
     teacher_input: Literal["full", "crop"] = "full"
+    # teacher_input="full": bound the teacher's input to this many pixels (0: no bound). A larger
+    # image is shrunk (aspect kept) for its teacher pass and the labels and weights are resized
+    # back (disparity scaled by the width ratio), so a cache refill costs at most one pass of
+    # this size whatever the user's image size; an option that changes the labels (coarser)
+    teacher_max_pixels: int = 0
     # torch.compile the teacher's forward (an opt-in speed option: same labels up to floating-point
     # noise; one graph per input size and teacher scale, each compiled once, minutes on a CPU, so it
     # pays with the teacher on the crops, whose sizes never change; docs/speed.md)
@@ -132,6 +139,11 @@ class SelfTrainConfig(OptimConfig):
                               "select=last has no score: use select=unsupervised or select=val")
         if self.anchor != "none" and not self.anchor_weight > 0:
             raise ConfigError(f"anchor_weight must be > 0, got {self.anchor_weight}")
+        if self.teacher_max_pixels < 0:
+            raise ConfigError(f"teacher_max_pixels must be >= 0 (0: no bound), got {self.teacher_max_pixels}")
+        if 0 < self.teacher_max_pixels < 64 * 64:
+            raise ConfigError(f"teacher_max_pixels={self.teacher_max_pixels} would shrink every image "
+                              "below 64x64 px for the teacher; give at least 4096, or 0 for no bound")
 
     @property
     def tolerance(self) -> float:
@@ -150,8 +162,10 @@ class PseudoLabeller:
     """Teacher pseudo-labels per full image, cached by (dataset, index, teacher version)."""
 
     def __init__(self, teacher: EMATeacher, cfg: FilterConfig, device: torch.device, cache: bool = True,
-                 anchor: str = "none", anchor_weight: float = 1.0, compile: bool = False):
+                 anchor: str = "none", anchor_weight: float = 1.0, compile: bool = False,
+                 max_pixels: int = 0):
         self.teacher = teacher
+        self.max_pixels = int(max_pixels)  # 0: the teacher sees every image at its own size
         # what the teacher passes call: the EMA module itself or its compiled wrapper (which reads
         # the same parameters, so EMA updates in place reach it)
         self.model = torch.compile(teacher.module, dynamic=False) if compile else teacher.module
@@ -179,13 +193,25 @@ class PseudoLabeller:
             maps = self._cache[full_key]
         else:
             self.misses += 1
-            out = teacher_pass(self.model, left[None].to(self.device), right[None].to(self.device), self.cfg)
-            maps = {k: getattr(out, k)[0].detach() for k in MAPS if getattr(out, k, None) is not None}
+            maps = self.teacher_maps(left, right)
             if self.cache_enabled:
                 self._cache[full_key] = maps
         if self.anchor == "none":
             return maps
         return with_anchor(maps, self.anchor_for(key, left, right, maps["disp"]), self.anchor_weight)
+
+    def teacher_maps(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One teacher pass on a full pair (3,H,W), shrunk first to at most ``max_pixels``; the
+        1,H,W maps at the pair's own size."""
+        l, r = left[None].to(self.device), right[None].to(self.device)
+        size = bounded_size(*left.shape[-2:], self.max_pixels)
+        if size != tuple(left.shape[-2:]):
+            l, r = resize_image(l.float(), size), resize_image(r.float(), size)
+        out = teacher_pass(self.model, l, r, self.cfg)
+        maps = {k: getattr(out, k)[0].detach() for k in MAPS if getattr(out, k, None) is not None}
+        if size != tuple(left.shape[-2:]):
+            maps = enlarge_maps(maps, tuple(left.shape[-2:]))
+        return maps
 
     def anchor_for(self, key: tuple, left: torch.Tensor, right: torch.Tensor,
                    teacher_disp: torch.Tensor | None = None) -> torch.Tensor:
@@ -198,6 +224,29 @@ class PseudoLabeller:
                 teacher_disp = full_prediction(self._start, left, right, self.device, self.cfg.iters)
             self._anchors[key] = sgbm_anchor(left, right, anchor_range(teacher_disp)).to(self.device)
         return self._anchors[key]
+
+
+def bounded_size(height: int, width: int, max_pixels: int) -> tuple[int, int]:
+    """(height, width) shrunk with its aspect kept to at most ``max_pixels`` pixels (0: as is)."""
+    if not max_pixels or height * width <= max_pixels:
+        return height, width
+    s = math.sqrt(max_pixels / (height * width))
+    h, w = max(1, math.floor(height * s)), max(1, math.floor(width * s))
+    return h, w
+
+
+def enlarge_maps(maps: dict[str, torch.Tensor], size: tuple[int, int]) -> dict[str, torch.Tensor]:
+    """Teacher maps (1,h,w each) bilinearly resized to ``size``; the disparity is multiplied by the
+    width ratio (it is measured in the image's pixels), weights below WEIGHT_FLOOR set to 0."""
+    out = {}
+    for k, v in maps.items():
+        big = F.interpolate(v[None].float(), size=size, mode="bilinear", align_corners=False)[0]
+        if k == "disp":
+            big = big * (size[1] / v.shape[-1])
+        else:
+            big = big.masked_fill(big < WEIGHT_FLOOR, 0.0)
+        out[k] = big.to(v.dtype)
+    return out
 
 
 def with_anchor(maps: dict[str, torch.Tensor], anchor: torch.Tensor, weight: float) -> dict[str, torch.Tensor]:
@@ -282,7 +331,8 @@ class SelfTrainStep:
         self.student, self.teacher, self.cfg, self.device = student, teacher, cfg, device
         self.unlabelled, self.labelled = unlabelled, labelled
         self.labeller = PseudoLabeller(teacher, cfg.filters, device, cache=cfg.cache, anchor=cfg.anchor,
-                                       anchor_weight=cfg.anchor_weight, compile=cfg.compile_teacher)
+                                       anchor_weight=cfg.anchor_weight, compile=cfg.compile_teacher,
+                                       max_pixels=cfg.teacher_max_pixels)
         self.iters = cfg.train_iters or unwrap(student).train_iters
         self.dist = dist
 
