@@ -426,3 +426,23 @@ def test_teacher_max_pixels_bounds_the_teachers_input_and_scales_its_labels(init
     fn = SelfTrainStep(student, EMATeacher(student), None, None, _cfg(init_ckpt, teacher_max_pixels=5000),
                        torch.device("cpu"))
     assert fn.labeller.max_pixels == 5000  # the config key reaches the labeller
+
+
+@pytest.mark.parametrize("teacher_input", ["full", "crop"])
+def test_anchored_run_on_images_smaller_than_the_crop(init_ckpt, tmp_path, teacher_input, monkeypatch):
+    """Images smaller than the crop are enlarged for training but scored at their own size by
+    the label-free selection: both read the labeller's SGBM anchors of the same image, each at
+    its own size (a regression: the selection's anchor, cached first, was cut for the enlarged
+    training image and the step failed on the size mismatch)."""
+    pytest.importorskip("cv2")
+    import cststereo.engine.selftrain as st
+
+    monkeypatch.setattr(st, "_warned_small", set())  # the warning comes once per image and process
+    cfg = _cfg(init_ckpt, anchor="sgbm", crop=(56, 96), steps=2, select_every=1, teacher_input=teacher_input,
+               strong_augment=False)
+    with pytest.warns(UserWarning, match="smaller than the crop"):
+        paths = selftrain(cfg, tmp_path / "run", progress=False, tensorboard=False)
+    logs = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in logs if "select_score" in r] == [0, 1, 2]
+    assert all(np.isfinite(r["loss"]) and 0 < r["anchor_frac"] <= 1 for r in logs if "loss" in r)
+    assert paths

@@ -187,7 +187,7 @@ class PseudoLabeller:
         if self.teacher.version != self._version:  # the teacher moved: every cached label is stale
             self._cache.clear()
             self._version = self.teacher.version
-        full_key = (*key, self._version)
+        full_key = (*key, tuple(left.shape[-2:]), self._version)  # the size: see anchor_for
         if self.cache_enabled and full_key in self._cache:
             self.hits += 1
             maps = self._cache[full_key]
@@ -215,10 +215,13 @@ class PseudoLabeller:
 
     def anchor_for(self, key: tuple, left: torch.Tensor, right: torch.Tensor,
                    teacher_disp: torch.Tensor | None = None) -> torch.Tensor:
-        """The full image's anchor 1,H,W (NaN = none), computed once per image. Its search range
-        comes from the start model's full-image prediction: ``teacher_disp`` (the teacher's
-        pseudo-label) while the teacher is still the start model, else one plain pass of the
-        kept start model (teacher on the crops, or the image first drawn after an EMA update)."""
+        """The full image's anchor 1,H,W (NaN = none), computed once per image and size (an image
+        smaller than the crop is enlarged for training, while the selection scores it at its own
+        size). Its search range comes from the start model's full-image prediction:
+        ``teacher_disp`` (the teacher's pseudo-label) while the teacher is still the start model,
+        else one plain pass of the kept start model (teacher on the crops, or the image first
+        drawn after an EMA update)."""
+        key = (*key, tuple(left.shape[-2:]))
         if key not in self._anchors:
             if teacher_disp is None or self.teacher.version != 0:
                 teacher_disp = full_prediction(self._start, left, right, self.device, self.cfg.iters)
