@@ -32,7 +32,7 @@ def working_size(height: int, width: int, scale: float) -> tuple[int, int]:
     return max(1, round(height * scale)), max(1, round(width * scale))
 
 
-def _resize_to_input(disp: torch.Tensor, height: int, width: int) -> torch.Tensor:
+def resize_disparity(disp: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """B,1,h,w disparity in working pixels -> B,1,height,width in input pixels (bilinear)."""
     h, w = disp.shape[-2:]
     if (h, w) == (height, width):
@@ -73,8 +73,8 @@ def predict(model, left: torch.Tensor, right: torch.Tensor, *, iters: int | None
         return out
     aux = dict(out.aux)
     aux["disp_work"], aux["work_scale"] = out.disp, w / W
-    iters_up = [_resize_to_input(d, H, W) for d in out.disp_iters]
-    disp = iters_up[-1] if iters_up else _resize_to_input(out.disp, H, W)
+    iters_up = [resize_disparity(d, H, W) for d in out.disp_iters]
+    disp = iters_up[-1] if iters_up else resize_disparity(out.disp, H, W)
     return StereoOutput(disp=disp, disp_iters=iters_up, aux=aux)
 
 

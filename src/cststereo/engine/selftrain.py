@@ -23,6 +23,7 @@ from cststereo.baselines import range_from_prediction as anchor_range  # SGBM's 
 from cststereo.config import replace, to_dict
 from cststereo.engine.batches import DatasetSpec, StepBatches, step_generator
 from cststereo.engine.distributed import SINGLE, Dist, init_distributed
+from cststereo.engine.evaluate import resize_disparity
 from cststereo.engine.hooks import EMAHook, EveryN, JSONLLogger, ProgressBar, StopAfter
 from cststereo.engine.trainer import OptimConfig, Trainer, atomic_torch_save, fit_run, open_run, unwrap
 from cststereo.errors import ConfigError, InputError
@@ -204,14 +205,13 @@ class PseudoLabeller:
         """One teacher pass on a full pair (3,H,W), shrunk first to at most ``max_pixels``; the
         1,H,W maps at the pair's own size."""
         l, r = left[None].to(self.device), right[None].to(self.device)
-        size = bounded_size(*left.shape[-2:], self.max_pixels)
-        if size != tuple(left.shape[-2:]):
+        full = tuple(left.shape[-2:])
+        size = bounded_size(*full, self.max_pixels)
+        if size != full:
             l, r = resize_image(l.float(), size), resize_image(r.float(), size)
         out = teacher_pass(self.model, l, r, self.cfg)
         maps = {k: getattr(out, k)[0].detach() for k in MAPS if getattr(out, k, None) is not None}
-        if size != tuple(left.shape[-2:]):
-            maps = enlarge_maps(maps, tuple(left.shape[-2:]))
-        return maps
+        return maps if size == full else enlarge_maps(maps, full)
 
     def anchor_for(self, key: tuple, left: torch.Tensor, right: torch.Tensor,
                    teacher_disp: torch.Tensor | None = None) -> torch.Tensor:
@@ -243,10 +243,10 @@ def enlarge_maps(maps: dict[str, torch.Tensor], size: tuple[int, int]) -> dict[s
     width ratio (it is measured in the image's pixels), weights below WEIGHT_FLOOR set to 0."""
     out = {}
     for k, v in maps.items():
-        big = F.interpolate(v[None].float(), size=size, mode="bilinear", align_corners=False)[0]
         if k == "disp":
-            big = big * (size[1] / v.shape[-1])
+            big = resize_disparity(v[None], *size)[0]
         else:
+            big = F.interpolate(v[None].float(), size=size, mode="bilinear", align_corners=False)[0]
             big = big.masked_fill(big < WEIGHT_FLOOR, 0.0)
         out[k] = big.to(v.dtype)
     return out
