@@ -146,7 +146,7 @@ def run(args) -> int:
     from cststereo import io
     from cststereo.commands._common import (beyond_range_warning, checkpoint_facts, fmt_size, load_model,
                                             setup_runtime)
-    from cststereo.engine.evaluate import working_size
+    from cststereo.resize import scaled_size
     from cststereo.errors import ConfigError, CSTStereoError, InputError
 
     setup_runtime(args)
@@ -230,7 +230,7 @@ def run(args) -> int:
                     written += [out / f"{name}_{k}.{e}" for k in conf for e in ("pfm", "png")]
                     _write_confidence(conf, out, name)
             H, W = disp.shape
-            at = "" if scale == 1 else f", network at {fmt_size(*working_size(H, W, scale))} (--scale {scale:g})"
+            at = "" if scale == 1 else f", network at {fmt_size(*scaled_size(H, W, scale))} (--scale {scale:g})"
             neg = f" ({n_neg} negative pixels written as 0)" if n_neg else ""
             print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}{fused}, {times[-1]:.2f} s")
             if calib_of is not None:
@@ -382,11 +382,11 @@ def _confidence_maps(model, left, right, scales, iters, scale: float = 1.0) -> d
     runs on the resized pair (as the disparity) and the weights are resized back."""
     import torch.nn.functional as F
 
-    from cststereo.engine.evaluate import working_size
+    from cststereo.resize import scaled_size
     from cststereo.selftrain.teacher import FilterConfig, teacher_pass
 
     H, W = left.shape[-2:]
-    h, w = working_size(H, W, scale)
+    h, w = scaled_size(H, W, scale)
     if (h, w) != (H, W):
         left, right = (F.interpolate(x, size=(h, w), mode="bilinear", antialias=True, align_corners=False)
                        .clamp_(0.0, 255.0) for x in (left, right))

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 
 from cststereo import metrics as M
 from cststereo.errors import ConfigError, InputError
+from cststereo.resize import resize_disparity, scaled_size
 from cststereo.types import StereoOutput
 
 #: default benchmark definition(s) by the dataset name a reader puts into ``StereoSample.dataset``
@@ -25,20 +26,6 @@ DEFAULT_BENCHMARK = {
     "eth3d": "eth3d",
     "sceneflow": "sceneflow",
 }
-
-
-def working_size(height: int, width: int, scale: float) -> tuple[int, int]:
-    """The size ``scale`` resizes an ``height`` x ``width`` image to (as the datasets' ``scale``)."""
-    return max(1, round(height * scale)), max(1, round(width * scale))
-
-
-def resize_disparity(disp: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """B,1,h,w disparity in working pixels -> B,1,height,width in input pixels (bilinear)."""
-    h, w = disp.shape[-2:]
-    if (h, w) == (height, width):
-        return disp
-    up = F.interpolate(disp.float(), size=(height, width), mode="bilinear", align_corners=False)
-    return up * (width / w)
 
 
 @torch.no_grad()
@@ -56,7 +43,7 @@ def predict(model, left: torch.Tensor, right: torch.Tensor, *, iters: int | None
     if not (math.isfinite(scale) and scale > 0):
         raise ConfigError(f"scale must be a number > 0, got {scale!r}")
     H, W = left.shape[-2:]
-    h, w = working_size(H, W, scale)
+    h, w = scaled_size(H, W, scale)
     if (h, w) != (H, W):
         def down(x):
             return F.interpolate(x.float(), size=(h, w), mode="bilinear", antialias=True,

@@ -23,14 +23,14 @@ from cststereo.baselines import range_from_prediction as anchor_range  # SGBM's 
 from cststereo.config import replace, to_dict
 from cststereo.engine.batches import DatasetSpec, StepBatches, step_generator
 from cststereo.engine.distributed import SINGLE, Dist, init_distributed
-from cststereo.engine.evaluate import resize_disparity
 from cststereo.engine.hooks import EMAHook, EveryN, JSONLLogger, ProgressBar, StopAfter
 from cststereo.engine.trainer import OptimConfig, Trainer, atomic_torch_save, fit_run, open_run, unwrap
 from cststereo.errors import ConfigError, InputError
 from cststereo.models.blocks import freeze_batchnorm2d
+from cststereo.resize import resize_disparity, resize_image
 from cststereo.selftrain.augment import StrongAugConfig, apply_params, sample_params
 from cststereo.selftrain.ema import EMATeacher, parse_every
-from cststereo.selftrain.teacher import WEIGHT_FLOOR, FilterConfig, _cap_exceed_frac, resize_image, teacher_pass
+from cststereo.selftrain.teacher import WEIGHT_FLOOR, FilterConfig, _cap_exceed_frac, teacher_pass
 
 MAPS = ("disp", "weight", "w_rc", "w_ic", "w_soft")
 

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 
 from cststereo.errors import ConfigError, InputError, check_same_size, check_shape
 from cststereo.models.base import StereoModel, unpad
+from cststereo.resize import resize_disparity, resize_image, scaled_size
 from cststereo.selftrain import filters
 from cststereo.types import StereoOutput
 
@@ -171,17 +172,6 @@ def _check_pair(left: torch.Tensor, right: torch.Tensor) -> None:
     check_same_size("left", left, "right", right)
 
 
-def resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Bilinear resize of a B,C,H,W image; antialiased when shrinking."""
-    shrink = size[0] < img.shape[-2] or size[1] < img.shape[-1]
-    return F.interpolate(img, size=size, mode="bilinear", align_corners=False, antialias=shrink)
-
-
-def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
-    """The input size of the pass at ``scale`` (rounded, at least 1 px)."""
-    return max(1, round(height * scale)), max(1, round(width * scale))
-
-
 # Training weights below this are set to 0: they change a loss by less than 1e-12 of its value, and
 # left in they make the backward pass compute on subnormal floats (measured: a CST step 3x slower on CPU).
 WEIGHT_FLOOR = 1e-12
@@ -220,9 +210,7 @@ def _predict_at_scale(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
         raise InputError(f"teacher pass at scale {scale}: {size[0]}x{size[1]} is below the model's minimum "
                          f"{min_size}x{min_size}; use larger images or change `scales`")
     out = _run(model, resize_image(left.float(), size), resize_image(right.float(), size), iters, keep)
-    # disparity is horizontal: rescale by the width ratio actually applied (= 1/s when W*s is whole)
-    back = F.interpolate(out.disp.float(), size=(height, width), mode="bilinear", align_corners=False)
-    return back * (width / size[1]), out
+    return resize_disparity(out.disp.float(), height, width), out
 
 
 def multiscale_predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
