@@ -15,6 +15,9 @@ Variants (all with batch 4 crops of 96x192, the defaults of ``SelfTrainConfig`` 
   anchored-crop  anchored with the teacher on the crops (teacher_input=crop, as the demo on
              the user's pairs)
   anchored-mixed  mixed, with the anchors
+  oracle-mixed  (not run by default) mixed, trained on the ``train`` images' own ground truth
+             instead of any pseudo-label (labels read: a bound on how far 100 steps of this
+             student and recipe can fit the images' labels; ``select=last``)
 
 With ``--curve`` the half-size EPE of the (same, train) images is logged at every selection check
 (read for this report only), and Spearman's rho between it and the selection score (and each of
@@ -52,7 +55,12 @@ def variants(root: str):
         "anchored": dict(datasets=(unl(0.5),), anchor="sgbm"),
         "anchored-crop": dict(datasets=(unl(0.5),), anchor="sgbm", teacher_input="crop"),
         "anchored-mixed": dict(datasets=(unl(0.5), unl(1.0)), anchor="sgbm"),
+        # a bound, labels read: every sample of the batch a labelled crop of the same images
+        "oracle-mixed": dict(datasets=(), labelled=(unl(0.5), unl(1.0)), labelled_per_batch=4, select="last"),
     }
+
+
+OPT_IN = ("oracle-mixed",)  # run only when named by --only
 
 
 def score(model, root: str) -> dict:
@@ -100,7 +108,7 @@ def main(argv=None) -> int:
         print("pretrained", json.dumps(res["pretrained"]), flush=True)
     suffix = "".join(f" {k}={v}" for k, v in overrides.items())
     for variant, over in variants(args.root).items():
-        if args.only and variant not in args.only:
+        if (args.only and variant not in args.only) or (not args.only and variant in OPT_IN):
             continue
         name = variant + suffix
         ema_every = args.ema_every if args.ema_every == "never" else int(args.ema_every)
@@ -111,8 +119,9 @@ def main(argv=None) -> int:
 
             curve = dict(val_every=every, val_dataset=DatasetSpec(
                 "folder", {"root": args.root, "split": "train", "scale": 0.5}))
-        cfg = SelfTrainConfig(init=args.init, steps=args.steps, ema_every=ema_every, seed=args.seed,
-                              select="unsupervised", select_every=every, save_every=every, **curve, **over)
+        cfg = SelfTrainConfig(**{"init": args.init, "steps": args.steps, "ema_every": ema_every, "seed": args.seed,
+                                 "select": "unsupervised", "select_every": every, "save_every": every,
+                                 **curve, **over})
         cfg = replace(cfg, overrides)
         run_dir = Path(args.work) / name.replace(" ", "_")
         t0 = time.time()
