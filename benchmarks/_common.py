@@ -23,6 +23,29 @@ def selftrain_overrides(parser, items: list[str]) -> dict:
     return overrides
 
 
+def add_scene_arguments(parser, split: str) -> None:
+    """``--root``, ``--split`` and repeatable ``--model LABEL=CHECKPOINT`` of the real-scene scripts."""
+    parser.add_argument("--root", required=True, help="folder with left/ right/ disp/ splits.json")
+    parser.add_argument("--split", default=split)
+    parser.add_argument("--model", action="append", required=True, metavar="LABEL=CHECKPOINT",
+                        help="a model to score (name or file); repeat for several")
+
+
+def parse_models(parser, items: list[str], reserved: tuple[str, ...] = ()) -> dict[str, str]:
+    """``--model`` items as label -> checkpoint; a malformed item or a repeated (or ``reserved``)
+    label is a parser error."""
+    models: dict[str, str] = {}
+    for item in items:
+        label, _, ckpt = item.partition("=")
+        if not label or not ckpt:
+            parser.error(f"--model takes LABEL=CHECKPOINT, got {item!r}")
+        if label in models or label in reserved:
+            parser.error(f"--model: the label {label!r} is used twice (or is reserved: "
+                         f"{', '.join(reserved) or 'none'}); give each model its own")
+        models[label] = ckpt
+    return models
+
+
 def git_commit() -> str:
     """The short commit of the checkout the benchmark runs from ("unknown" outside git)."""
     try:

@@ -25,17 +25,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from _common import git_commit
+from _common import add_scene_arguments, git_commit, parse_models
 
 REGIONS = ("matched", "holes", "all")
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--root", required=True, help="folder with left/ right/ disp/ splits.json")
-    p.add_argument("--split", default="test")
-    p.add_argument("--model", action="append", required=True, metavar="LABEL=CHECKPOINT",
-                   help="a model to score (name or file); repeat for several")
+    add_scene_arguments(p, split="test")
     p.add_argument("--scale", type=float, nargs="+", default=[0.5, 1.0])
     p.add_argument("--fuse", action="store_true",
                    help="also score each model fused with SGBM (predict --fuse-sgbm), label-free range")
@@ -51,14 +48,7 @@ def main(argv=None) -> int:
     from cststereo.models import load_checkpoint
 
     commit, t0 = git_commit(), time.time()
-    models = {}
-    for item in args.model:
-        label, _, ckpt = item.partition("=")
-        if not ckpt:
-            p.error(f"--model takes LABEL=CHECKPOINT, got {item!r}")
-        if label in models or label == "SGBM":
-            p.error(f"--model: the label {label!r} is used twice (or is SGBM's); give each model its own")
-        models[label] = load_checkpoint(ckpt)
+    models = {label: load_checkpoint(ckpt) for label, ckpt in parse_models(p, args.model, ("SGBM",)).items()}
     result = {"commit": commit, "date": time.strftime("%Y-%m-%d"), "split": args.split,
               "models": dict(m.partition("=")[::2] for m in args.model), "command": "python " + " ".join(sys.argv),
               "scales": {}}

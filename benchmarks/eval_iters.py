@@ -19,15 +19,12 @@ from pathlib import Path
 
 import torch
 
-from _common import git_commit
+from _common import add_scene_arguments, git_commit, parse_models
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--root", required=True, help="folder with left/ right/ disp/ splits.json")
-    p.add_argument("--split", default="train")
-    p.add_argument("--model", action="append", required=True, metavar="LABEL=CHECKPOINT",
-                   help="a model to score (name or file); repeat for several")
+    add_scene_arguments(p, split="train")
     p.add_argument("--iters", type=int, nargs="+", default=[8, 12, 16, 24])
     p.add_argument("--scale", type=float, nargs="+", default=[0.5, 1.0])
     p.add_argument("--threads", type=int, default=2)
@@ -35,20 +32,15 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if any(n < 1 for n in args.iters):
         p.error("--iters must be >= 1")
+    models = parse_models(p, args.model)
     torch.set_num_threads(args.threads)
 
     from cststereo.data.registry import build_dataset
     from cststereo.engine.evaluate import evaluate
     from cststereo.models import load_checkpoint
 
-    models = []
-    for item in args.model:
-        label, sep, ckpt = item.partition("=")
-        if not sep or not label or not ckpt:
-            p.error(f"--model wants LABEL=CHECKPOINT, got {item!r}")
-        models.append((label, ckpt))
     rows = []
-    for label, ckpt in models:
+    for label, ckpt in models.items():
         model = load_checkpoint(ckpt)
         for scale in args.scale:
             data = build_dataset("folder", root=args.root, split=args.split, scale=scale)
