@@ -15,6 +15,8 @@ Variants (all with batch 4 crops of 96x192, the defaults of ``SelfTrainConfig`` 
   anchored-crop  anchored with the teacher on the crops (teacher_input=crop, as the demo on
              the user's pairs)
   anchored-mixed  mixed, with the anchors
+  anchored-mixed-stored2  (not run by default) anchored-mixed with the stored-size images drawn
+             twice as often as the half-size ones (dataset weights 1 : 2)
   oracle-mixed  (not run by default) mixed, trained on the ``train`` images' own ground truth
              instead of any pseudo-label (labels read: a bound on how far 100 steps of this
              student and recipe can fit the images' labels; ``select=last``)
@@ -43,8 +45,8 @@ SIZES = (("half", 0.5), ("stored", 1.0))
 def variants(root: str):
     from cststereo.engine.batches import DatasetSpec
 
-    def unl(scale):
-        return DatasetSpec("folder", {"root": root, "split": "train", "scale": scale})
+    def unl(scale, weight=1.0):
+        return DatasetSpec("folder", {"root": root, "split": "train", "scale": scale}, weight=weight)
 
     src = (DatasetSpec("synthetic", {"preset": "source_wide", "n": 100_000, "size": [128, 256], "seed": 7}),)
     return {
@@ -55,12 +57,13 @@ def variants(root: str):
         "anchored": dict(datasets=(unl(0.5),), anchor="sgbm"),
         "anchored-crop": dict(datasets=(unl(0.5),), anchor="sgbm", teacher_input="crop"),
         "anchored-mixed": dict(datasets=(unl(0.5), unl(1.0)), anchor="sgbm"),
+        "anchored-mixed-stored2": dict(datasets=(unl(0.5), unl(1.0, weight=2.0)), anchor="sgbm"),
         # a bound, labels read: every sample of the batch a labelled crop of the same images
         "oracle-mixed": dict(datasets=(), labelled=(unl(0.5), unl(1.0)), labelled_per_batch=4, select="last"),
     }
 
 
-OPT_IN = ("oracle-mixed",)  # run only when named by --only
+OPT_IN = ("anchored-mixed-stored2", "oracle-mixed")  # run only when named by --only
 
 
 def score(model, root: str) -> dict:
