@@ -43,3 +43,14 @@ def test_resize_image_antialiases_only_when_shrinking():
     assert not torch.allclose(small, F.interpolate(img, size=(16, 24), mode="bilinear", align_corners=False))
     big = resize_image(img, (64, 96))
     assert torch.allclose(big, F.interpolate(img, size=(64, 96), mode="bilinear", align_corners=False))
+
+
+def test_resize_view_is_the_antialiased_resize_clamped_to_the_image_range():
+    from cststereo.resize import resize_view
+
+    board = ((torch.arange(40)[:, None] // 2 + torch.arange(60)[None] // 2) % 2).float().expand(1, 3, 40, 60) * 255
+    small = resize_view(board, (15, 22))
+    plain = F.interpolate(board, size=(15, 22), mode="bilinear", align_corners=False, antialias=True)
+    assert small.dtype == torch.float32 and small.min() >= 0 and small.max() <= 255
+    assert torch.equal(small, plain.clamp(0, 255))
+    assert torch.equal(resize_view(board.to(torch.uint8), (15, 22)), small)  # any dtype in, float32 out

@@ -22,6 +22,13 @@ def resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(img, size=size, mode="bilinear", align_corners=False, antialias=shrink)
 
 
+def resize_view(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """A B,3,H,W view (0..255) at ``size`` for a network run at another scale: bilinear with
+    antialiasing, as float32, clamped to 0..255 (antialiasing overshoots at sharp edges)."""
+    return F.interpolate(img.float(), size=size, mode="bilinear", antialias=True,
+                         align_corners=False).clamp_(0.0, 255.0)
+
+
 def resize_disparity(disp: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """B,1,h,w disparity in working pixels -> B,1,height,width in input pixels (bilinear)."""
     h, w = disp.shape[-2:]

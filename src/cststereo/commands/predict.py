@@ -382,14 +382,13 @@ def _confidence_maps(model, left, right, scales, iters, scale: float = 1.0) -> d
     runs on the resized pair (as the disparity) and the weights are resized back."""
     import torch.nn.functional as F
 
-    from cststereo.resize import scaled_size
+    from cststereo.resize import resize_view, scaled_size
     from cststereo.selftrain.teacher import FilterConfig, teacher_pass
 
     H, W = left.shape[-2:]
     h, w = scaled_size(H, W, scale)
     if (h, w) != (H, W):
-        left, right = (F.interpolate(x, size=(h, w), mode="bilinear", antialias=True, align_corners=False)
-                       .clamp_(0.0, 255.0) for x in (left, right))
+        left, right = resize_view(left, (h, w)), resize_view(right, (h, w))
     t = teacher_pass(model, left, right, FilterConfig(scales=scales, iters=iters))
     maps = {}
     for key in ("w_rc", "w_ic", "w_soft"):

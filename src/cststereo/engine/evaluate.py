@@ -11,11 +11,10 @@ from typing import Any, Iterable
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from cststereo import metrics as M
 from cststereo.errors import ConfigError, InputError
-from cststereo.resize import resize_disparity, scaled_size
+from cststereo.resize import resize_disparity, resize_view, scaled_size
 from cststereo.types import StereoOutput
 
 #: default benchmark definition(s) by the dataset name a reader puts into ``StereoSample.dataset``
@@ -45,11 +44,7 @@ def predict(model, left: torch.Tensor, right: torch.Tensor, *, iters: int | None
     H, W = left.shape[-2:]
     h, w = scaled_size(H, W, scale)
     if (h, w) != (H, W):
-        def down(x):
-            return F.interpolate(x.float(), size=(h, w), mode="bilinear", antialias=True,
-                                 align_corners=False).clamp_(0.0, 255.0)
-
-        left, right = down(left), down(right)
+        left, right = resize_view(left, (h, w)), resize_view(right, (h, w))
     was_training = model.training
     model.eval()
     try:
