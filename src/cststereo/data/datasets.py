@@ -31,6 +31,7 @@ from torch.utils.data import Dataset
 from cststereo import io
 from cststereo.data.registry import register_dataset
 from cststereo.errors import ConfigError, FileFormatError
+from cststereo.resize import resize_view, scaled_size
 from cststereo.types import StereoSample
 
 __all__ = [
@@ -58,12 +59,6 @@ MIDDEVAL3_OFFICIAL_TRAIN = (
 # resizing
 
 
-def _resize_image(img: torch.Tensor, h: int, w: int) -> torch.Tensor:
-    """3,H,W -> 3,h,w, bilinear with antialiasing (area-like when shrinking)."""
-    out = F.interpolate(img[None], size=(h, w), mode="bilinear", antialias=True, align_corners=False)
-    return out[0].clamp_(0.0, 255.0)
-
-
 def _resize_nearest(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """C,H,W (any dtype) -> C,h,w by nearest sampling at pixel centres: no values are mixed."""
     out = F.interpolate(x[None].float(), size=(h, w), mode="nearest-exact")[0]
@@ -84,10 +79,10 @@ def rescale_sample(sample: StereoSample, scale: float) -> StereoSample:
     if scale == 1.0:
         return sample
     H, W = sample.size
-    h, w = max(1, round(H * scale)), max(1, round(W * scale))
+    h, w = scaled_size(H, W, scale)
     meta = {k: (_resize_nearest(v, h, w) if isinstance(v, torch.Tensor) and v.shape[-2:] == (H, W) else v)
             for k, v in sample.meta.items()}
-    out = StereoSample(_resize_image(sample.left, h, w), _resize_image(sample.right, h, w),
+    out = StereoSample(resize_view(sample.left[None], (h, w))[0], resize_view(sample.right[None], (h, w))[0],
                        name=sample.name, dataset=sample.dataset, scale=sample.scale * scale, meta=meta)
     if sample.disp is not None:
         out.disp = _resize_nearest(sample.disp, h, w) * (w / W)  # 1,h,w
