@@ -18,7 +18,7 @@ Variants (all with batch 4 crops of 96x192, the defaults of ``SelfTrainConfig`` 
   anchored-mixed-stored2  (not run by default) anchored-mixed with the stored-size images drawn
              twice as often as the half-size ones (dataset weights 1 : 2)
   oracle-mixed  (not run by default) mixed, trained on the ``train`` images' own ground truth
-             instead of any pseudo-label (labels read: a bound on how far 100 steps of this
+             instead of any pseudo-label (labels read: a bound on how far ``--steps`` steps of this
              student and recipe can fit the images' labels; ``select=last``)
 
 With ``--curve`` the half-size EPE of the (same, train) images is logged at every selection check
