@@ -38,6 +38,30 @@ def test_sgbm_is_accurate_on_an_exact_synthetic_pair():
     assert abs(np.median((pred4 - pred)[inner]) - 4.0) < 0.3
 
 
+@pytest.mark.skipif(not baselines.have_opencv(), reason="opencv-python-headless is not installed")
+def test_sgbm_at_scale_searches_the_scaled_range_and_answers_in_the_samples_pixels(monkeypatch):
+    import torch
+
+    from cststereo.data.synthetic import render_pair
+    from cststereo.types import StereoSample
+
+    p = render_pair("source", 96, 192, seed=11, degrade=False)
+    view = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float()  # noqa: E731
+    s = StereoSample(view(p["left"]), view(p["right"]), torch.from_numpy(p["disp"])[None],
+                     torch.ones(1, 96, 192, dtype=torch.bool), name="p")
+    np.testing.assert_array_equal(baselines.sgbm_at_scale(s, 1.0), baselines.sgbm_sample(s))
+    seen = []
+    real_views = baselines.sgbm_views
+    monkeypatch.setattr(baselines, "sgbm_views", lambda l, r, m, **kw: seen.append((l.shape, m)) or real_views(l, r, m, **kw))
+    up = baselines.sgbm_at_scale(s, 2.0)
+    assert seen == [((3, 192, 384), pytest.approx(2 * float(p["disp"].max())))]
+    assert up.shape == (96, 192)
+    err = np.abs(up - p["disp"])[p["nocc"]]  # in the sample's pixels: not twice the disparity
+    assert np.median(err) < 0.5 and (err > 3).mean() < 0.25  # (edges blur when upsampled)
+    r = baselines.evaluate_sgbm([s], scale=2.0)
+    assert r["aggregate"]["epe"] == pytest.approx(float(np.abs(up - p["disp"]).mean()), rel=1e-5)
+
+
 def test_sgbm_errors(monkeypatch):
     img = np.zeros((16, 32, 3), np.uint8)
     if baselines.have_opencv():

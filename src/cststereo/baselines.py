@@ -131,10 +131,30 @@ def fuse_sgbm(disp: np.ndarray, left, right, max_disp: float | None = None) -> t
     return np.where(took, checked, disp).astype(np.float32), took
 
 
-def evaluate_sgbm(dataset) -> dict:
+def sgbm_at_scale(sample, scale: float) -> np.ndarray:
+    """:func:`sgbm_sample` run on the views resized by ``scale`` (the range scaled with them), its
+    disparity resized back to the sample's size in the sample's pixels (like ``evaluate
+    --scale``); ``scale`` 1 is :func:`sgbm_sample` itself."""
+    import torch
+
+    from cststereo.resize import resize_disparity, resize_view, scaled_size
+
+    if scale == 1:
+        return sgbm_sample(sample)
+    h, w = sample.left.shape[-2:]
+    size = scaled_size(h, w, scale)
+    gt = sample.disp[0].numpy()
+    ok = np.isfinite(gt) & (sample.valid[0].numpy() if sample.valid is not None else True)
+    left, right = (resize_view(v[None], size)[0] for v in (sample.left, sample.right))
+    disp = sgbm_views(left, right, float(gt[ok].max()) * size[1] / w)
+    return resize_disparity(torch.from_numpy(disp)[None, None], h, w)[0, 0].numpy()
+
+
+def evaluate_sgbm(dataset, scale: float = 1.0) -> dict:
     """SGBM on every labelled sample of ``dataset`` (each given its own GT range), scored like
     ``cststereo evaluate --benchmark plain``: ``{"aggregate": mean over images of the per-image
-    metrics, "per_image": [{"name", "epe", ...}]}`` on the valid, finite GT pixels."""
+    metrics, "per_image": [{"name", "epe", ...}]}`` on the valid, finite GT pixels. ``scale``: run
+    on the views resized by it and score the disparity resized back (:func:`sgbm_at_scale`)."""
     from cststereo import metrics as M
 
     rows = []
@@ -144,5 +164,5 @@ def evaluate_sgbm(dataset) -> dict:
             raise InputError(f"SGBM evaluation: sample {s.name or i} has no ground truth")
         gt = s.disp[0].numpy()
         valid = (s.valid[0].numpy() if s.valid is not None else True) & np.isfinite(gt)
-        rows.append({"name": s.name or str(i), **M.disparity_metrics(sgbm_sample(s), gt, valid)})
+        rows.append({"name": s.name or str(i), **M.disparity_metrics(sgbm_at_scale(s, scale), gt, valid)})
     return {"aggregate": M.aggregate(rows, "per_image"), "per_image": rows}
