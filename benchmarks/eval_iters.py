@@ -1,13 +1,18 @@
-"""A model's real-scene error against the number of update iterations it runs at inference.
+"""A model's real-scene error against the iterations and the scale it runs at inference.
 
 Iterative models (RAFT-Stereo, IGEV-Stereo, Selective-IGEV) refine their disparity at every
-update; ``cststereo evaluate --iters N`` and ``predict --iters N`` choose how many. This scores
-each ``--model`` on the labelled scenes of ``--split`` at each ``--iters`` and each ``--scale``
-(mean over scenes of per-scene EPE px and bad-2 % over all GT pixels, like the real-adaptation
-benchmark's tables) and the seconds per image. Choose a count on the ``train`` split only.
+update; ``cststereo evaluate --iters N`` and ``predict --iters N`` choose how many, and ``--scale
+S`` runs the network on the views resized by S (the disparity comes back at the input size in
+its pixels). This scores each ``--model`` on the labelled scenes of ``--split`` at each
+``--iters``, each ``--infer-scale`` and each dataset ``--scale`` (mean over scenes of per-scene
+EPE px and bad-2 % over all GT pixels, like the real-adaptation benchmark's tables) and the
+seconds per image; ``--sgbm`` adds OpenCV SGBM (given each scene's range) at each inference
+scale. Choose a setting on the ``train`` split only.
 
     python benchmarks/eval_iters.py --root ../shared/data/real --split train \\
         --model student=runs/x/best_student.safetensors --iters 8 12 16 24 --threads 2
+    python benchmarks/eval_iters.py --root ../shared/data/real --split train --scale 0.5 \\
+        --model student=runs/x/best_student.safetensors --iters 12 --infer-scale 1 1.5 2 --sgbm
 """
 from __future__ import annotations
 
@@ -26,33 +31,54 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scene_arguments(p, split="train")
     p.add_argument("--iters", type=int, nargs="+", default=[8, 12, 16, 24])
-    p.add_argument("--scale", type=float, nargs="+", default=[0.5, 1.0])
+    p.add_argument("--scale", type=float, nargs="+", default=[0.5, 1.0],
+                   help="dataset scales: views and GT resized (0.5 = the 'half' columns)")
+    p.add_argument("--infer-scale", type=float, nargs="+", default=[1.0],
+                   help="inference scales: the network (and --sgbm) runs on the views resized by S, "
+                        "scored at the dataset scale (cststereo evaluate --scale S)")
+    p.add_argument("--sgbm", action="store_true", help="also OpenCV SGBM at each inference scale")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default="", help="write the results here as JSON")
     args = p.parse_args(argv)
     if any(n < 1 for n in args.iters):
         p.error("--iters must be >= 1")
-    models = parse_models(p, args.model)
+    if any(not s > 0 for s in args.scale + args.infer_scale):
+        p.error("--scale and --infer-scale must be > 0")
+    models = parse_models(p, args.model, reserved=("SGBM",))
     torch.set_num_threads(args.threads)
 
+    from cststereo.baselines import evaluate_sgbm, require_opencv
     from cststereo.data.registry import build_dataset
     from cststereo.engine.evaluate import evaluate
     from cststereo.models import load_checkpoint
 
+    if args.sgbm:
+        require_opencv("--sgbm")  # before any work
     rows = []
-    for label, ckpt in models.items():
-        model = load_checkpoint(ckpt)
-        for scale in args.scale:
-            data = build_dataset("folder", root=args.root, split=args.split, scale=scale)
-            for n in args.iters:
+
+    def report(row: dict) -> None:
+        rows.append(row)
+        print(f"{row['model']:12s} scale {row['scale']:<4g} inference x{row['infer_scale']:<4g} "
+              f"iters {row['iters'] or '-':>3}  EPE {row['epe']:.3f}  bad-2 {row['bad2']:.2f}"
+              f"  ({row['seconds_per_image']:.2f} s/image)", flush=True)
+
+    for scale in args.scale:
+        data = build_dataset("folder", root=args.root, split=args.split, scale=scale)
+        for infer in args.infer_scale:
+            if args.sgbm:
                 t0 = time.perf_counter()
-                res = evaluate(model, data, iters=n, benchmark=None, progress=False)
-                t = res["tables"]["all"]
-                row = {"model": label, "scale": scale, "iters": n, "epe": t["epe"], "bad2": t["bad2"],
-                       "seconds_per_image": res.get("seconds_per_image"), "wall": time.perf_counter() - t0}
-                rows.append(row)
-                print(f"{label:12s} scale {scale:<4g} iters {n:3d}  EPE {t['epe']:.3f}  bad-2 {t['bad2']:.2f}"
-                      f"  ({row['seconds_per_image']:.2f} s/image)", flush=True)
+                agg = evaluate_sgbm(data, scale=infer)["aggregate"]
+                report({"model": "SGBM", "scale": scale, "infer_scale": infer, "iters": None, "epe": agg["epe"],
+                        "bad2": agg["bad2"], "seconds_per_image": (time.perf_counter() - t0) / len(data)})
+            for label, ckpt in models.items():
+                model = load_checkpoint(ckpt)
+                for n in args.iters:
+                    t0 = time.perf_counter()
+                    res = evaluate(model, data, iters=n, benchmark=None, progress=False, scale=infer)
+                    t = res["tables"]["all"]
+                    report({"model": label, "scale": scale, "infer_scale": infer, "iters": n, "epe": t["epe"],
+                            "bad2": t["bad2"], "seconds_per_image": res.get("seconds_per_image"),
+                            "wall": time.perf_counter() - t0})
     if args.json:
         Path(args.json).write_text(json.dumps({"commit": git_commit(), "command": " ".join(sys.argv),
                                                "split": args.split, "rows": rows}, indent=1))

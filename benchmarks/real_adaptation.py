@@ -47,7 +47,14 @@ import torch
 
 from _common import git_commit, selftrain_overrides
 
-SIZES = (("stored", 1.0), ("half", 0.5))
+SIZES = (("stored", 1.0, 1.0), ("half", 0.5, 1.0))  # (column, dataset scale, inference scale)
+
+
+def sizes(half_infer: float = 1.0) -> tuple[tuple[str, float, float], ...]:
+    """The evaluated sizes: stored and half, plus the half-size views predicted at ``half_infer``
+    times their size (``--half-infer-scale``; ``cststereo evaluate --scale``) when it is not 1."""
+    extra = ((f"half x{half_infer:g}", 0.5, half_infer),) if half_infer != 1 else ()
+    return SIZES + extra
 MODES = (("none", "ST, no filter", {"filters.mode": "none"}), ("hard", "ST, hard filter", {"filters.mode": "hard"}),
          ("soft", "CST (soft)", {}), ("anchored", "CST + SGBM anchors (anchor=sgbm)", {"anchor": "sgbm"}))
 ORACLE = "oracle: the same recipe on the train split's ground truth (labels read)"
@@ -55,22 +62,22 @@ ROWS = [key for key, _, _ in MODES] + ["transductive", "anchored_transductive", 
 
 
 # ------------------------------------------------------------------------------------- SGBM
-def evaluate_sgbm(root: str, split: str, scale: float) -> dict:
+def evaluate_sgbm(root: str, split: str, scale: float, infer: float = 1.0) -> dict:
     from cststereo import baselines
     from cststereo.data.registry import build_dataset
 
-    r = baselines.evaluate_sgbm(build_dataset("folder", root=root, split=split, scale=scale))
+    r = baselines.evaluate_sgbm(build_dataset("folder", root=root, split=split, scale=scale), scale=infer)
     return {"epe": r["aggregate"]["epe"], "bad2": r["aggregate"]["bad2"],
             "per_scene": {row["name"]: row["epe"] for row in r["per_image"]}}
 
 
 # ------------------------------------------------------------------------------------ model
-def evaluate_model(model, root: str, split: str, scale: float) -> dict:
+def evaluate_model(model, root: str, split: str, scale: float, infer: float = 1.0) -> dict:
     from cststereo.data.registry import build_dataset
     from cststereo.engine.evaluate import evaluate
 
     ds = build_dataset("folder", root=root, split=split, scale=scale)
-    r = evaluate(model, ds, benchmark=None, progress=False)
+    r = evaluate(model, ds, benchmark=None, progress=False, scale=infer)
     t = r["tables"]["all"]
     return {"epe": t["epe"], "bad2": t["bad2"],
             "per_scene": {row["name"]: row["all"]["epe"] if "all" in row else row.get("epe")
@@ -150,7 +157,8 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
         res["rho_terms"] = {k: spearman(res["terms"][k], [r["val_student_epe"] for r in checks]) for k in terms}
     for tag, path in (("selected", paths["best_student"]), ("last", paths["student"])):
         model = load_checkpoint(path)
-        res[tag] = {name: evaluate_model(model, args.root, "test", s) for name, s in SIZES}
+        res[tag] = {name: evaluate_model(model, args.root, "test", s, i)
+                    for name, s, i in sizes(args.half_infer_scale)}
     return res
 
 
@@ -162,7 +170,7 @@ def _mean_spread(vals: list[float]) -> tuple[float, float]:
 
 def write_report(path: Path, result: dict) -> None:
     rows = result["rows"]
-    cols = [f"{s} {m}" for s, _ in SIZES for m in ("EPE px", "bad-2 %")]
+    cols = [f"{s} {m}" for s, _, _ in sizes(result.get("half_infer_scale", 1.0)) for m in ("EPE px", "bad-2 %")]
     lines = [
         "# CST domain adaptation on real scenes",
         "",
@@ -184,7 +192,8 @@ def write_report(path: Path, result: dict) -> None:
         "",
         "Evaluated on the `test` split (7 scenes of scene families absent from `train`); mean over "
         "scenes of per-scene EPE and bad-2 over all GT pixels; 'stored' = the files' size (disparity "
-        "up to 77 px), 'half' = both views and GT resized by 0.5. Self-training rows: mean +- "
+        "up to 77 px), 'half' = both views and GT resized by 0.5 ('half xS': those views predicted at "
+        "S times their size and the disparity scored at half size). Self-training rows: mean +- "
         "standard deviation over seeds.",
         "",
         "| row | " + " | ".join(cols) + " |",
@@ -199,7 +208,7 @@ def write_report(path: Path, result: dict) -> None:
 
     for row in rows:
         cells = []
-        for s, _ in SIZES:
+        for s, _, _ in sizes(result.get("half_infer_scale", 1.0)):
             for key in ("epe", "bad2"):
                 vals = row["values"].get(s, {}).get(key, [])
                 cells.append(fmt(_mean_spread(vals)) if vals else "n/a")
@@ -270,6 +279,9 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="SelfTrainConfig override for every self-training run (e.g. "
                          "strong_augment=false); recorded in the report")
+    ap.add_argument("--half-infer-scale", type=float, default=1.0, metavar="S",
+                    help="also score the half-size views predicted at S times their size (cststereo "
+                         "evaluate --scale S; SGBM likewise), a column 'half xS'; choose S on train")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="runs/real_adaptation", help="directory for the runs")
     ap.add_argument("--out", default="docs/real_adaptation.md")
@@ -278,6 +290,8 @@ def main() -> None:
     unknown = [r.strip() for r in args.rows.split(",") if r.strip() and r.strip() not in ROWS]
     if unknown:
         ap.error(f"unknown row(s) {', '.join(unknown)}; choose from {', '.join(ROWS)}")
+    if not args.half_infer_scale > 0:
+        ap.error(f"--half-infer-scale must be > 0, got {args.half_infer_scale}")
     args.overrides = selftrain_overrides(ap, args.set)
     torch.set_num_threads(args.threads)
     from cststereo.errors import ConfigError
@@ -289,12 +303,13 @@ def main() -> None:
     notes: list[str] = []
     rows: list[dict] = []
     model = load_checkpoint(args.init)
-    pre = {name: evaluate_model(model, args.root, "test", s) for name, s in SIZES}
+    evaluated = sizes(args.half_infer_scale)
+    pre = {name: evaluate_model(model, args.root, "test", s, i) for name, s, i in evaluated}
     rows.append({"name": "pretrained", "values": {s: {k: [pre[s][k]] for k in ("epe", "bad2")} for s in pre},
                  "per_scene": {s: pre[s]["per_scene"] for s in pre}})
     print("pretrained", {s: (round(pre[s]["epe"], 3), round(pre[s]["bad2"], 4)) for s in pre}, flush=True)
     try:
-        sg = {name: evaluate_sgbm(args.root, "test", s) for name, s in SIZES}
+        sg = {name: evaluate_sgbm(args.root, "test", s, i) for name, s, i in evaluated}
         rows.append({"name": "SGBM (OpenCV, 3-way, block 5)",
                      "values": {s: {k: [sg[s][k]] for k in ("epe", "bad2")} for s in sg},
                      "per_scene": {s: sg[s]["per_scene"] for s in sg}})
@@ -303,7 +318,7 @@ def main() -> None:
         notes.append(f"SGBM not run: {exc}")
     confidence = {}
     if args.confidence:
-        for name, sc in SIZES:
+        for name, sc, _ in SIZES:
             confidence[name] = confidence_per_scene(model, args.root, sc)
             print("confidence", name, "done", flush=True)
     wanted = [r.strip() for r in args.rows.split(",") if r.strip()]
@@ -325,7 +340,7 @@ def main() -> None:
             row["rho"].append(res["rho"])
             row["selected_steps"].append(res["selected_step"])
             for target, key in ((row, "selected"), (last_row, "last")):
-                for s, _ in SIZES:
+                for s, _, _ in evaluated:
                     for k in ("epe", "bad2"):
                         target["values"].setdefault(s, {}).setdefault(k, []).append(res[key][s][k])
             print(name, "seed", seed, {k: {s: round(res[k][s]["epe"], 3) for s in res[k]}
@@ -339,7 +354,7 @@ def main() -> None:
         "crop": list(args.crop), "train_scale": args.train_scale, "ema_every": args.ema_every,
         "ema_decay": args.ema_decay, "lr": args.lr, "check_every": args.check_every, "seeds": args.seeds,
         "source_per_batch": args.source_per_batch, "source_preset": args.source_preset, "notes": notes,
-        "overrides": args.overrides, "confidence": confidence,
+        "overrides": args.overrides, "confidence": confidence, "half_infer_scale": args.half_infer_scale,
     }
     Path(args.json).write_text(json.dumps(result, indent=1, default=float))
     write_report(Path(args.out), result)

@@ -57,3 +57,50 @@ def test_lowres_floor_restores_a_plane_and_loses_a_step_edge():
     step = torch.where(x < 24, torch.full_like(x, 5.0), torch.full_like(x, 25.0))
     err = (floor.reduce_and_restore(step, valid, 4) - step).abs()
     assert err[:, :20].max() < 1e-4 and err[:, 28:].max() < 1e-4 and err[:, 20:28].max() > 2
+
+
+def test_eval_iters_scores_each_inference_scale_like_evaluate(tmp_path, init_ckpt):
+    """--infer-scale S is `evaluate(..., scale=S)` on the --scale dataset (not a resized GT)."""
+    import json
+    import shutil
+
+    from cststereo.data.registry import build_dataset
+    from cststereo.engine import demo
+    from cststereo.engine.evaluate import evaluate
+    from cststereo.models import load_checkpoint
+
+    scene = sorted((demo.REAL_DEMO / "test" / "left").iterdir())[0].stem
+    for sub in ("left", "right", "disp"):
+        (tmp_path / sub).mkdir()
+        for f in (demo.REAL_DEMO / "test" / sub).iterdir():
+            if f.stem == scene:
+                shutil.copy(f, tmp_path / sub / f.name)
+    (tmp_path / "splits.json").write_text(json.dumps({"train": [scene]}))
+    out = tmp_path / "r.json"
+    assert _load("eval_iters").main(["--root", str(tmp_path), "--model", f"m={init_ckpt}", "--iters", "2",
+                                     "--scale", "0.5", "--infer-scale", "1", "2", "--threads", "1",
+                                     "--json", str(out)]) == 0
+    rows = {r["infer_scale"]: r for r in json.loads(out.read_text())["rows"]}
+    ds = build_dataset("folder", root=str(tmp_path), split="train", scale=0.5)
+    model = load_checkpoint(init_ckpt)
+    for s in (1.0, 2.0):
+        want = evaluate(model, ds, iters=2, benchmark=None, progress=False, scale=s)["tables"]["all"]
+        assert rows[s]["epe"] == pytest.approx(want["epe"], rel=1e-6)
+        assert rows[s]["bad2"] == pytest.approx(want["bad2"], rel=1e-6)
+    assert rows[1.0]["epe"] != pytest.approx(rows[2.0]["epe"], rel=1e-3)  # the scale reached the model
+
+
+def test_real_adaptation_reports_a_half_size_column_predicted_at_another_scale(tmp_path):
+    ra = _load("real_adaptation")
+    assert [n for n, _, _ in ra.sizes()] == ["stored", "half"]
+    assert ra.sizes(2.0)[-1] == ("half x2", 0.5, 2.0)
+    vals = {"stored": {"epe": [3.0], "bad2": [30.0]}, "half": {"epe": [1.5], "bad2": [20.0]},
+            "half x2": {"epe": [1.25], "bad2": [17.5]}}
+    result = {"rows": [{"name": "pretrained", "values": vals}], "commit": "c", "date": "d", "minutes": 1.0,
+              "threads": 2, "command": "x", "init": "m", "steps": 1, "batch_size": 4, "crop": [96, 192],
+              "train_scale": [0.5], "ema_every": 20, "ema_decay": 0.99, "lr": 1e-4, "check_every": 1,
+              "seeds": 1, "source_per_batch": 0, "source_preset": "source_wide", "half_infer_scale": 2.0}
+    ra.write_report(tmp_path / "r.md", result)
+    text = (tmp_path / "r.md").read_text()
+    assert "| row | stored EPE px | stored bad-2 % | half EPE px | half bad-2 % | half x2 EPE px | half x2 bad-2 % |" in text
+    assert "| pretrained | 3.00 | 30.00 | 1.50 | 20.00 | 1.25 | 17.50 |" in text
