@@ -133,13 +133,32 @@ def resolve_anchor(cfg: DemoConfig) -> tuple[str, str]:
     return "sgbm", "SGBM anchors (anchor=auto on your pairs)"
 
 
+def filter_config(cfg: DemoConfig):
+    """The CST filters of the demo's teacher (and of its weight-ranking step)."""
+    from cststereo.selftrain.teacher import FilterConfig
+
+    return FilterConfig(scales=cfg.scales, mode=cfg.mode, filter=cfg.filter)
+
+
+def selftrain_config(cfg: DemoConfig, unl_specs, teacher_input: str, anchor: str):
+    """The demo's self-training run on ``unl_specs`` (also what benchmarks/demo_budget.py runs)."""
+    from cststereo.engine.selftrain import SelfTrainConfig
+    from cststereo.models import resolve_checkpoint
+
+    return SelfTrainConfig(
+        init=str(resolve_checkpoint(cfg.checkpoint)), datasets=tuple(unl_specs), select="unsupervised",
+        select_images=cfg.select_images, select_every=cfg.check_every, batch_size=cfg.batch_size,
+        crop=cfg.crop, steps=cfg.steps, lr=cfg.lr, filters=filter_config(cfg), ema_every=cfg.ema_every,
+        ema_decay=cfg.ema_decay, teacher_input=teacher_input, anchor=anchor, seed=cfg.seed,
+        save_every=cfg.check_every, log_every=5, device=cfg.device)
+
+
 def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """Run the whole job; returns the metrics.json content (also written to ``out_dir``)."""
     from cststereo.engine.confidence import evaluate_confidence
     from cststereo.engine.evaluate import evaluate, predict
-    from cststereo.engine.selftrain import SelfTrainConfig, selftrain
-    from cststereo.models import load_checkpoint, resolve_checkpoint
-    from cststereo.selftrain.teacher import FilterConfig
+    from cststereo.engine.selftrain import selftrain
+    from cststereo.models import load_checkpoint
 
     t_start = time.time()
     out = Path(out_dir)
@@ -178,7 +197,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     sgbm, sgbm_scenes, sgbm_note = _sgbm_scores(evals, cfg.sgbm)
     for key, scenes in sgbm_scenes.items():
         per_scene[key]["sgbm"] = scenes
-    filt = FilterConfig(scales=cfg.scales, mode=cfg.mode, filter=cfg.filter)
+    filt = filter_config(cfg)
     say("[2/4] ranking quality of the pseudo-label weights on the pretrained teacher")
     confidence, conf_curves = {}, {}
     for key, ds in evals.items():
@@ -190,12 +209,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     teacher_input = cfg.teacher_input if cfg.teacher_input != "auto" else ("crop" if cfg.left else "full")
     say(f"[3/4] self-training for {cfg.steps} steps on the unlabelled real images "
         f"(teacher on the {'crops' if teacher_input == 'crop' else 'full images, cached'}; {anchor_note})")
-    st_cfg = SelfTrainConfig(
-        init=str(resolve_checkpoint(cfg.checkpoint)), datasets=tuple(unl_specs), select="unsupervised",
-        select_images=cfg.select_images, select_every=cfg.check_every, batch_size=cfg.batch_size,
-        crop=cfg.crop, steps=cfg.steps, lr=cfg.lr, filters=filt, ema_every=cfg.ema_every,
-        ema_decay=cfg.ema_decay, teacher_input=teacher_input, anchor=anchor, seed=cfg.seed,
-        save_every=cfg.check_every, log_every=5, device=cfg.device)
+    st_cfg = selftrain_config(cfg, unl_specs, teacher_input, anchor)
     run_dir = out / "selftrain"
     paths = selftrain(st_cfg, run_dir, progress=progress, tensorboard=False)
     best = json.loads((run_dir / "best_student.json").read_text())
