@@ -58,6 +58,10 @@ def test_sgbm_at_scale_searches_the_scaled_range_and_answers_in_the_samples_pixe
     assert up.shape == (96, 192)
     err = np.abs(up - p["disp"])[p["nocc"]]  # in the sample's pixels: not twice the disparity
     assert np.median(err) < 0.5 and (err > 3).mean() < 0.25  # (edges blur when upsampled)
+    unlabelled = StereoSample(s.left, s.right, name="u")
+    with pytest.raises(InputError, match="no ground truth.*give max_disp"):
+        baselines.sgbm_at_scale(unlabelled, 2.0)
+    assert baselines.sgbm_at_scale(unlabelled, 2.0, max_disp=float(p["disp"].max())).shape == (96, 192)
     r = baselines.evaluate_sgbm([s], scale=2.0)
     assert r["aggregate"]["epe"] == pytest.approx(float(np.abs(up - p["disp"]).mean()), rel=1e-5)
 

@@ -90,14 +90,17 @@ def sgbm_sample(sample, max_disp: float | None = None) -> np.ndarray:
     project's real-scene comparisons: SGBM is given the scene's range) and must be given for an
     unlabelled sample.
     """
-    if max_disp is None:
-        if sample.disp is None:
-            raise InputError(f"SGBM on {sample.name}: no ground truth to take the disparity range from; "
-                             "give max_disp")
-        gt = sample.disp[0].numpy()
-        ok = np.isfinite(gt) & (sample.valid[0].numpy() if sample.valid is not None else True)
-        max_disp = float(gt[ok].max())
-    return sgbm_views(sample.left, sample.right, max_disp)
+    return sgbm_views(sample.left, sample.right, _gt_range(sample) if max_disp is None else max_disp)
+
+
+def _gt_range(sample) -> float:
+    """The largest ground-truth disparity of a sample (SGBM's search range in the comparisons)."""
+    if sample.disp is None:
+        raise InputError(f"SGBM on {sample.name}: no ground truth to take the disparity range from; "
+                         "give max_disp")
+    gt = sample.disp[0].numpy()
+    ok = np.isfinite(gt) & (sample.valid[0].numpy() if sample.valid is not None else True)
+    return float(gt[ok].max())
 
 
 def sgbm_views(left, right, max_disp: float, *, fill: bool = True) -> np.ndarray:
@@ -131,22 +134,21 @@ def fuse_sgbm(disp: np.ndarray, left, right, max_disp: float | None = None) -> t
     return np.where(took, checked, disp).astype(np.float32), took
 
 
-def sgbm_at_scale(sample, scale: float) -> np.ndarray:
-    """:func:`sgbm_sample` run on the views resized by ``scale`` (the range scaled with them), its
-    disparity resized back to the sample's size in the sample's pixels (like ``evaluate
-    --scale``); ``scale`` 1 is :func:`sgbm_sample` itself."""
+def sgbm_at_scale(sample, scale: float, max_disp: float | None = None) -> np.ndarray:
+    """:func:`sgbm_sample` run on the views resized by ``scale`` (the range, in the sample's
+    pixels, scaled with them), its disparity resized back to the sample's size in the sample's
+    pixels (like ``evaluate --scale``); ``scale`` 1 is :func:`sgbm_sample` itself."""
     import torch
 
     from cststereo.resize import resize_disparity, resize_view, scaled_size
 
     if scale == 1:
-        return sgbm_sample(sample)
+        return sgbm_sample(sample, max_disp)
     h, w = sample.left.shape[-2:]
     size = scaled_size(h, w, scale)
-    gt = sample.disp[0].numpy()
-    ok = np.isfinite(gt) & (sample.valid[0].numpy() if sample.valid is not None else True)
+    rng = _gt_range(sample) if max_disp is None else max_disp
     left, right = (resize_view(v[None], size)[0] for v in (sample.left, sample.right))
-    disp = sgbm_views(left, right, float(gt[ok].max()) * size[1] / w)
+    disp = sgbm_views(left, right, rng * size[1] / w)
     return resize_disparity(torch.from_numpy(disp)[None, None], h, w)[0, 0].numpy()
 
 
