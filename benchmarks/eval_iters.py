@@ -62,6 +62,7 @@ def main(argv=None) -> int:
               f"iters {row['iters'] or '-':>3}  EPE {row['epe']:.3f}  bad-2 {row['bad2']:.2f}"
               f"  ({row['seconds_per_image']:.2f} s/image)", flush=True)
 
+    loaded = {label: load_checkpoint(ckpt) for label, ckpt in models.items()}  # once, for every setting
     for scale in args.scale:
         data = build_dataset("folder", root=args.root, split=args.split, scale=scale)
         for infer in args.infer_scale:
@@ -70,8 +71,7 @@ def main(argv=None) -> int:
                 agg = evaluate_sgbm(data, scale=infer)["aggregate"]
                 report({"model": "SGBM", "scale": scale, "infer_scale": infer, "iters": None, "epe": agg["epe"],
                         "bad2": agg["bad2"], "seconds_per_image": (time.perf_counter() - t0) / len(data)})
-            for label, ckpt in models.items():
-                model = load_checkpoint(ckpt)
+            for label, model in loaded.items():
                 for n in args.iters:
                     t0 = time.perf_counter()
                     res = evaluate(model, data, iters=n, benchmark=None, progress=False, scale=infer)

@@ -55,6 +55,8 @@ def sizes(half_infer: float = 1.0) -> tuple[tuple[str, float, float], ...]:
     times their size (``--half-infer-scale``; ``cststereo evaluate --scale``) when it is not 1."""
     extra = ((f"half x{half_infer:g}", 0.5, half_infer),) if half_infer != 1 else ()
     return SIZES + extra
+
+
 MODES = (("none", "ST, no filter", {"filters.mode": "none"}), ("hard", "ST, hard filter", {"filters.mode": "hard"}),
          ("soft", "CST (soft)", {}), ("anchored", "CST + SGBM anchors (anchor=sgbm)", {"anchor": "sgbm"}))
 ORACLE = "oracle: the same recipe on the train split's ground truth (labels read)"
@@ -170,7 +172,8 @@ def _mean_spread(vals: list[float]) -> tuple[float, float]:
 
 def write_report(path: Path, result: dict) -> None:
     rows = result["rows"]
-    cols = [f"{s} {m}" for s, _, _ in sizes(result.get("half_infer_scale", 1.0)) for m in ("EPE px", "bad-2 %")]
+    evaluated = sizes(result.get("half_infer_scale", 1.0))
+    cols = [f"{s} {m}" for s, _, _ in evaluated for m in ("EPE px", "bad-2 %")]
     lines = [
         "# CST domain adaptation on real scenes",
         "",
@@ -208,7 +211,7 @@ def write_report(path: Path, result: dict) -> None:
 
     for row in rows:
         cells = []
-        for s, _, _ in sizes(result.get("half_infer_scale", 1.0)):
+        for s, _, _ in evaluated:
             for key in ("epe", "bad2"):
                 vals = row["values"].get(s, {}).get(key, [])
                 cells.append(fmt(_mean_spread(vals)) if vals else "n/a")
