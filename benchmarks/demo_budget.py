@@ -71,7 +71,7 @@ def main(argv=None) -> int:
         for steps in args.steps:
             for seed in range(args.seeds):
                 cfg = replace(base, steps=steps, seed=seed)
-                _, unl, _ = demo._datasets(cfg)
+                _, unl, _ = demo.demo_datasets(cfg)
                 out = Path(args.work) / f"steps{steps}_seed{seed}"
                 torch.manual_seed(seed)
                 t0 = time.time()

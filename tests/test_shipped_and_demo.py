@@ -190,6 +190,26 @@ def test_demo_anchor_resolution(monkeypatch):
     assert demo.resolve_anchor(user)[0] == "sgbm"
 
 
+def test_demo_datasets_bundled_and_user_pairs():
+    """The demo's data: the bundled unlabelled scenes (as many as asked, Motorcycle last) with the
+    held-out real scenes as the main set; the user's pairs, scored when their GT is given."""
+    from cststereo.config import replace
+    from cststereo.engine import demo
+    from cststereo.errors import ConfigError
+
+    evals, unl, main_key = demo.demo_datasets(replace(demo.DemoConfig(), {"unlabelled": 3}))
+    assert main_key == "real_test" and set(evals) == {"real_test", "motorcycle"}
+    assert [s.name for s in unl] == ["folder", "motorcycle"] and unl[0].kwargs["limit"] == 3
+    assert len(unl[0].build()) == 3
+    evals, unl, main_key = demo.demo_datasets(replace(demo.DemoConfig(), {"unlabelled": 0}))
+    assert [s.name for s in unl] == ["motorcycle"]
+    user = demo.DemoConfig(left=("l.png",), right=("r.png",))
+    evals, unl, main_key = demo.demo_datasets(user)
+    assert main_key == "real_test" and set(evals) == {"real_test"} and [s.name for s in unl] == ["pairs"]
+    with pytest.raises(ConfigError, match="unlabelled must be in 0..8"):
+        demo.demo_datasets(replace(demo.DemoConfig(), {"unlabelled": 9}))
+
+
 def test_evaluate_scores_given_predictions_as_it_scores_the_model():
     """evaluate(predictions=...) scores an earlier call's kept predictions without the model: the
     same tables as running the model, also for the SGBM hybrid (what the demo's hybrid row uses);

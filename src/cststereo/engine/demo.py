@@ -76,8 +76,10 @@ def _save_pred(path: Path, arr: np.ndarray) -> None:
     write_pfm(path, arr.astype(np.float32))
 
 
-def _datasets(cfg: DemoConfig):
-    """(evaluation sets {key: dataset}, unlabelled DatasetSpecs, the key of the main set)."""
+def demo_datasets(cfg: DemoConfig):
+    """The demo's data for ``cfg``: (evaluation sets {key: dataset}, unlabelled DatasetSpecs, the key
+    of the main set). Public for benchmarks that rerun the demo's self-training
+    (``benchmarks/demo_budget.py``) with :func:`selftrain_config`."""
     from cststereo.data.registry import build_dataset
 
     test = build_dataset("folder", root=str(REAL_DEMO / "test"))
@@ -165,7 +167,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     anchor, anchor_note = resolve_anchor(cfg)
-    evals, unl_specs, main_key = _datasets(cfg)
+    evals, unl_specs, main_key = demo_datasets(cfg)
     model = load_checkpoint(cfg.checkpoint, device=cfg.device)
     say = (lambda s: print(s, flush=True)) if progress else (lambda s: None)
     unlabelled_pairs = unl_specs[0].build(labels=False) if cfg.left and not cfg.gt else None
