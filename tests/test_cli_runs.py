@@ -48,6 +48,7 @@ def test_selftrain_refuses_an_out_with_a_run_resumes_alone_and_extends(init_ckpt
     assert main(["selftrain", "--out", str(out), "--resume"]) == 0
     said = capsys.readouterr().out
     assert "is finished (step 2 of steps=2)" in said and "--set steps=N" in said
+    assert "use: " in said and "student.safetensors is the last step" in said  # and which checkpoint to use
     assert (out / "log.jsonl").read_text() == log_before
 
     # a resume whose config differs names the keys; steps may be extended

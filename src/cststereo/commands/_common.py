@@ -166,6 +166,31 @@ def check_run_out(out: str, *, resume: bool, overwrite: bool, command: str) -> b
     return not path.exists()
 
 
+def start_run(args, cfg, *, command: str, on_finished=None) -> tuple[int | None, bool]:
+    """What ``train`` and ``selftrain`` do before their run: check ``cfg.device``, answer
+    ``--print-config``, prepare ``--out`` (:func:`check_run_out`), and on ``--resume`` check the
+    saved config and stop when the run already reached ``cfg.steps`` (the message, then
+    ``on_finished()`` if given). Returns (exit code, or None to start the run; whether ``--out``
+    was created)."""
+    from cststereo.config import to_dict
+    from cststereo.engine.trainer import check_resume_config, saved_step
+
+    check_device(cfg.device, option="device")
+    if args.print_config:
+        print(json.dumps(to_dict(cfg), indent=2))
+        return 0, False
+    created = check_run_out(args.out, resume=args.resume, overwrite=args.overwrite, command=command)
+    if args.resume:
+        check_resume_config(args.out, to_dict(cfg))
+        step = saved_step(args.out)
+        if step >= cfg.steps:
+            print(finished_message(command, args, step, cfg.steps))
+            if on_finished is not None:
+                on_finished()
+            return 0, created
+    return None, created
+
+
 def resume_command(command: str, args) -> str:
     import shlex
 

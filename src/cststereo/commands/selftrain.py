@@ -85,10 +85,10 @@ def run(args) -> int:
     import sys
 
     from cststereo.commands import _common as C
-    from cststereo.config import from_dict, parse_overrides, replace, to_dict
+    from cststereo.config import from_dict, parse_overrides, replace
     from cststereo.engine import selftrain as ST
     from cststereo.engine.distributed import is_main_process
-    from cststereo.engine.trainer import check_resume_config, saved_step
+    from cststereo.engine.trainer import saved_step
     from cststereo.errors import ConfigError
     from cststereo.selftrain.ema import parse_every
 
@@ -145,18 +145,10 @@ def run(args) -> int:
     if args.skip_bad:
         cfg = replace(cfg, {"datasets": [{"name": d.name, "kwargs": {**d.kwargs, "skip_bad": True},
                                           "weight": d.weight} for d in cfg.datasets]})
-    C.check_device(cfg.device, option="device")
-    if args.print_config:
-        print(json.dumps(to_dict(cfg), indent=2))
-        return 0
-    created = C.check_run_out(args.out, resume=args.resume, overwrite=args.overwrite, command="selftrain")
-    if args.resume:
-        check_resume_config(args.out, to_dict(cfg))
-        step = saved_step(args.out)
-        if step >= cfg.steps:
-            print(C.finished_message("selftrain", args, step, cfg.steps))
-            print(recommendation(args.out, cfg))
-            return 0
+    code, created = C.start_run(args, cfg, command="selftrain",
+                                on_finished=lambda: print(recommendation(args.out, cfg)))
+    if code is not None:
+        return code
     every = parse_every(cfg.ema_every)
     if every is not None and every > cfg.steps:
         print(f"cststereo selftrain: warning: ema_every={every} exceeds steps={cfg.steps}: the teacher is "

@@ -48,13 +48,10 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import json
-
     from cststereo.commands import _common as C
-    from cststereo.config import parse_overrides, replace, to_dict
+    from cststereo.config import parse_overrides, replace
     from cststereo.engine import supervised as S
     from cststereo.engine.distributed import is_main_process
-    from cststereo.engine.trainer import check_resume_config, saved_step
     from cststereo.errors import ConfigError
 
     C.setup_runtime(args)
@@ -74,17 +71,9 @@ def run(args) -> int:
     if args.amp:
         overrides["amp"] = args.amp
     cfg = replace(cfg, overrides)
-    C.check_device(cfg.device, option="device")
-    if args.print_config:
-        print(json.dumps(to_dict(cfg), indent=2))
-        return 0
-    created = C.check_run_out(args.out, resume=args.resume, overwrite=args.overwrite, command="train")
-    if args.resume:
-        check_resume_config(args.out, to_dict(cfg))
-        step = saved_step(args.out)
-        if step >= cfg.steps:
-            print(C.finished_message("train", args, step, cfg.steps))
-            return 0
+    code, created = C.start_run(args, cfg, command="train")
+    if code is not None:
+        return code
     progress = "lines" if args.no_progress else True
     path = C.guard_run(lambda: S.train(cfg, args.out, resume=args.resume, progress=progress,
                                        dist_backend=args.dist_backend),
