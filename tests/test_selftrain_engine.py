@@ -365,9 +365,9 @@ def test_mask_out_of_view_zeroes_the_weight_left_of_the_right_crop(init_ckpt, mo
     cfg = _cfg(init_ckpt, anchor="sgbm", crop=[48, 96], strong_augment=False, datasets=(ds,))
     pool = StepBatches([ds.build(labels=False)], [1.0], batch_size=2, transform=None, seed=1, total_steps=1)
     fn = SelfTrainStep(student, EMATeacher(student, every=2), pool, None, cfg, torch.device("cpu"))
-    out = [float(fn(0)[0])]
+    out = [float(fn(0)[0].detach())]
     fn.cfg = replace(cfg, {"mask_out_of_view": True})  # the same step again (labels from the cache)
-    out.append(float(fn(0)[0]))
+    out.append(float(fn(0)[0].detach()))
     (t0, w0), (t1, w1) = seen
     assert torch.equal(t0, t1)
     cols = torch.arange(96.0).expand_as(t0)
