@@ -192,7 +192,8 @@ def test_demo_anchor_resolution(monkeypatch):
 
 def test_demo_datasets_bundled_and_user_pairs():
     """The demo's data: the bundled unlabelled scenes (as many as asked, Motorcycle last) with the
-    held-out real scenes as the main set; the user's pairs, scored when their GT is given."""
+    held-out real scenes as the main set; the user's pairs without GT, the held-out scenes still
+    the main set (with GT: test_demo_on_user_pairs_with_and_without_gt)."""
     from cststereo.config import replace
     from cststereo.engine import demo
     from cststereo.errors import ConfigError
