@@ -30,6 +30,10 @@ Metrics: mean over scenes of per-scene EPE (px) and bad-2 (%), all GT pixels, at
 and at half size (disparities in pixels of the size evaluated).
 
     python benchmarks/real_adaptation.py --root ../shared/data/real --threads 2 --seeds 3
+
+A run cut short (a stopped session, a lost machine) goes on with the same command plus
+``--resume``: finished runs in ``--work`` are evaluated again, a stopped one continues from its
+last checkpoint exactly (the same students as an uninterrupted run).
 """
 from __future__ import annotations
 
@@ -119,9 +123,13 @@ def spearman(a: list[float], b: list[float]) -> float:
 
 
 def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, out: Path) -> dict:
+    """One self-training run in ``out`` and its students' test numbers. With ``args.resume`` a run
+    directory that holds a trainer state is continued exactly (a finished one is only evaluated);
+    its config must be the same (the engine refuses otherwise, naming the keys that differ)."""
     from cststereo.config import replace
     from cststereo.engine.batches import DatasetSpec
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
+    from cststereo.engine.trainer import saved_step
     from cststereo.models import load_checkpoint
 
     unls = tuple(DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": s})
@@ -142,8 +150,9 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
         save_every=args.check_every, log_every=10)
     overrides = {**overrides, **args.overrides}  # --set applies to every run, after the row's own
     cfg = replace(cfg, overrides) if overrides else cfg
+    resumed = saved_step(out) if getattr(args, "resume", False) else None
     t0 = time.time()
-    paths = selftrain(cfg, out, progress=False, tensorboard=False)
+    paths = selftrain(cfg, out, resume=resumed is not None, progress=False, tensorboard=False)
     seconds = time.time() - t0
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     checks = [r for r in log if "select_score" in r and "val_student_epe" in r]
@@ -151,7 +160,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     if not checks:  # select=last (oracle): the test curve alone
         checks = [{**r, "select_score": float("nan")} for r in log if "val_student_epe" in r]
     best = json.loads((out / "best_student.json").read_text())
-    res = {"seconds": seconds, "rho": rho, "selected_step": best["step"],
+    res = {"seconds": seconds, "resumed_from": resumed, "rho": rho, "selected_step": best["step"],
            "checks": [(r["step"], r["select_score"], r["val_student_epe"]) for r in checks]}
     terms = [k for k in ("select_photo", "select_anchor") if checks and all(k in r for r in checks)]
     if terms:  # with anchors: each term of the score on its own, for the record
@@ -287,6 +296,10 @@ def main() -> None:
                          "evaluate --scale S; SGBM likewise), a column 'half xS'; choose S on train")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="runs/real_adaptation", help="directory for the runs")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the runs already in --work (same command): a finished run is only "
+                         "evaluated, a stopped one goes on from its last checkpoint, exactly; without it "
+                         "an existing run directory is started again")
     ap.add_argument("--out", default="docs/real_adaptation.md")
     ap.add_argument("--json", default="docs/real_adaptation.json")
     args = ap.parse_args()
@@ -340,6 +353,9 @@ def main() -> None:
             tag = re.sub(r"[^a-z0-9]+", "_", name.split(" (")[0].lower()).strip("_")
             res = run_selftrain(args, args.init, split, seed, overrides, work / f"{tag}_seed{seed}")
             row["runs"].append(res)
+            if res["resumed_from"] is not None:
+                notes.append(f"{name}, seed {seed}: continued with --resume from step {res['resumed_from']} "
+                             f"(its {res['seconds']:.0f} s and this report's minutes are this call's only)")
             row["rho"].append(res["rho"])
             row["selected_steps"].append(res["selected_step"])
             for target, key in ((row, "selected"), (last_row, "last")):
@@ -348,7 +364,9 @@ def main() -> None:
                         target["values"].setdefault(s, {}).setdefault(k, []).append(res[key][s][k])
             print(name, "seed", seed, {k: {s: round(res[k][s]["epe"], 3) for s in res[k]}
                                        for k in ("selected", "last")},
-                  "rho", round(res["rho"], 2), f"{res['seconds']:.0f}s", flush=True)
+                  "rho", round(res["rho"], 2), f"{res['seconds']:.0f}s",
+                  *(() if res["resumed_from"] is None else (f"(resumed at step {res['resumed_from']})",)),
+                  flush=True)
         rows += [row, last_row]
     result = {
         "rows": rows, "commit": commit, "date": time.strftime("%Y-%m-%d"),

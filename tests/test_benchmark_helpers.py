@@ -104,3 +104,53 @@ def test_real_adaptation_reports_a_half_size_column_predicted_at_another_scale(t
     text = (tmp_path / "r.md").read_text()
     assert "| row | stored EPE px | stored bad-2 % | half EPE px | half bad-2 % | half x2 EPE px | half x2 bad-2 % |" in text
     assert "| pretrained | 3.00 | 30.00 | 1.50 | 20.00 | 1.25 | 17.50 |" in text
+
+
+def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_ckpt):
+    """--resume goes on from a run's last checkpoint to the same student as an uninterrupted run,
+    and a finished run is only evaluated again (same numbers, no step trained)."""
+    import json
+    import shutil
+
+    from cststereo.engine import demo
+
+    root = tmp_path / "data"
+    scenes = sorted(f.stem for f in (demo.REAL_DEMO / "test" / "left").iterdir())[:2]
+    for sub in ("left", "right", "disp"):
+        (root / sub).mkdir(parents=True)
+        for f in (demo.REAL_DEMO / "test" / sub).iterdir():
+            if f.stem in scenes:
+                shutil.copy(f, root / sub / f.name)
+    (root / "splits.json").write_text(json.dumps({"train": scenes[:1], "test": scenes[1:]}))
+    ra = _load("real_adaptation")
+
+    def run(work, steps, *extra):
+        out = tmp_path / f"{work}_{steps}{'_'.join(extra)}.json"
+        argv = ["x", "--root", str(root), "--init", init_ckpt, "--seeds", "1", "--steps", str(steps),
+                "--check-every", "1", "--batch-size", "1", "--crop", "32", "64", "--select-images", "1",
+                "--rows", "soft", "--no-confidence", "--set", "train_iters=2", "--set", "filters.scales=[1.0,0.5]",
+                "--set", "val_iters=2", "--set", "strong_augment=false", "--threads", "1",
+                "--work", str(tmp_path / work), "--out", str(out.with_suffix(".md")), "--json", str(out), *extra]
+        old, sys.argv = sys.argv, argv
+        try:
+            ra.main()
+        finally:
+            sys.argv = old
+        row = next(r for r in json.loads(out.read_text())["rows"] if r["name"] == "CST (soft)")
+        return row["runs"][0], json.loads(out.read_text())["notes"]
+
+    whole, _ = run("whole", 3)
+    assert whole["resumed_from"] is None
+    part, _ = run("split", 2)
+    assert part["resumed_from"] is None and [c[0] for c in part["checks"]] == [0, 1, 2]
+    cont, notes = run("split", 3, "--resume")
+    assert cont["resumed_from"] == 2 and any("--resume from step 2" in n for n in notes)
+    assert [c[0] for c in cont["checks"]] == [0, 1, 2, 3]
+    for tag in ("last", "selected"):
+        for size in ("stored", "half"):
+            assert cont[tag][size]["epe"] == pytest.approx(whole[tag][size]["epe"], rel=1e-5)
+    again, _ = run("split", 3, "--resume")  # finished: evaluated only
+    assert again["resumed_from"] == 3 and again["last"] == cont["last"]
+    log = (tmp_path / "split" / "cst_seed0" / "log.jsonl").read_text().splitlines()
+    assert sum('"select_score"' in line for line in log) == 4  # no check repeated or lost
+    assert sum('"wall_seconds"' in line for line in log) == 3  # three calls on one log, none restarted
