@@ -74,7 +74,8 @@ def evaluate_sgbm(root: str, split: str, scale: float, infer: float = 1.0) -> di
 
     r = baselines.evaluate_sgbm(build_dataset("folder", root=root, split=split, scale=scale), scale=infer)
     return {"epe": r["aggregate"]["epe"], "bad2": r["aggregate"]["bad2"],
-            "per_scene": {row["name"]: row["epe"] for row in r["per_image"]}}
+            "per_scene": {row["name"]: row["epe"] for row in r["per_image"]},
+            "per_scene_bad2": {row["name"]: row["bad2"] for row in r["per_image"]}}
 
 
 # ------------------------------------------------------------------------------------ model
@@ -85,9 +86,9 @@ def evaluate_model(model, root: str, split: str, scale: float, infer: float = 1.
     ds = build_dataset("folder", root=root, split=split, scale=scale)
     r = evaluate(model, ds, benchmark=None, progress=False, scale=infer)
     t = r["tables"]["all"]
-    return {"epe": t["epe"], "bad2": t["bad2"],
-            "per_scene": {row["name"]: row["all"]["epe"] if "all" in row else row.get("epe")
-                          for row in r["per_image"]}}
+    rows = [(row["name"], row.get("all", row)) for row in r["per_image"]]
+    return {"epe": t["epe"], "bad2": t["bad2"], "per_scene": {name: m["epe"] for name, m in rows},
+            "per_scene_bad2": {name: m["bad2"] for name, m in rows}}
 
 
 def confidence_per_scene(model, root: str, scale: float) -> dict:
@@ -322,13 +323,15 @@ def main() -> None:
     evaluated = sizes(args.half_infer_scale)
     pre = {name: evaluate_model(model, args.root, "test", s, i) for name, s, i in evaluated}
     rows.append({"name": "pretrained", "values": {s: {k: [pre[s][k]] for k in ("epe", "bad2")} for s in pre},
-                 "per_scene": {s: pre[s]["per_scene"] for s in pre}})
+                 "per_scene": {s: pre[s]["per_scene"] for s in pre},
+                 "per_scene_bad2": {s: pre[s]["per_scene_bad2"] for s in pre}})
     print("pretrained", {s: (round(pre[s]["epe"], 3), round(pre[s]["bad2"], 4)) for s in pre}, flush=True)
     try:
         sg = {name: evaluate_sgbm(args.root, "test", s, i) for name, s, i in evaluated}
         rows.append({"name": "SGBM (OpenCV, 3-way, block 5)",
                      "values": {s: {k: [sg[s][k]] for k in ("epe", "bad2")} for s in sg},
-                     "per_scene": {s: sg[s]["per_scene"] for s in sg}})
+                     "per_scene": {s: sg[s]["per_scene"] for s in sg},
+                     "per_scene_bad2": {s: sg[s]["per_scene_bad2"] for s in sg}})
         print("sgbm", {s: (round(sg[s]["epe"], 3), round(sg[s]["bad2"], 4)) for s in sg}, flush=True)
     except ConfigError as exc:  # OpenCV missing
         notes.append(f"SGBM not run: {exc}")

@@ -115,7 +115,7 @@ def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_c
     from cststereo.engine import demo
 
     root = tmp_path / "data"
-    scenes = sorted(f.stem for f in (demo.REAL_DEMO / "test" / "left").iterdir())[:2]
+    scenes = sorted(f.stem for f in (demo.REAL_DEMO / "test" / "left").iterdir())[:3]
     for sub in ("left", "right", "disp"):
         (root / sub).mkdir(parents=True)
         for f in (demo.REAL_DEMO / "test" / sub).iterdir():
@@ -141,6 +141,10 @@ def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_c
 
     whole, _ = run("whole", 3)
     assert whole["resumed_from"] is None
+    for size in ("stored", "half"):  # the per-scene numbers are those the means are taken of
+        for key in ("epe", "bad2"):
+            per = whole["last"][size]["per_scene" if key == "epe" else "per_scene_bad2"]
+            assert list(per) == scenes[1:] and whole["last"][size][key] == pytest.approx(sum(per.values()) / len(per))
     part, _ = run("split", 2)
     assert part["resumed_from"] is None and [c[0] for c in part["checks"]] == [0, 1, 2]
     cont, notes = run("split", 3, "--resume")
