@@ -116,9 +116,12 @@ def test_wrapped_student_and_mismatch():
     student = make_student()
     teacher = EMATeacher(nn.DataParallel(student), decay=0.5, every=1)
     assert set(teacher.module.state_dict()) == set(student.state_dict())
+    before = [p.detach().clone() for p in teacher.module.parameters()]
     set_params(student, 2.0)
     teacher.update(nn.DataParallel(student))
     assert teacher.version == 1
+    for i, (b, p) in enumerate(zip(before, teacher.module.parameters())):  # averaged with the unwrapped student
+        assert torch.allclose(p, 0.5 * b + 0.5 * (2.0 + i))
     with pytest.raises(InputError, match="differ"):
         teacher.update(nn.Sequential(nn.Conv2d(1, 3, 1)))
 

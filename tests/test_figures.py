@@ -54,6 +54,19 @@ def test_error_map_and_invalid_pixels(tmp_path, maps):
     pred, gt, valid = maps
     out = F.error_map(pred, gt, valid, vmax=4.0, path=tmp_path / "e.png", size_px=(300, 240))
     assert _png(out).size == (300, 240)
+    # invalid GT (False in valid, or NaN) is drawn grey: only the pixels of the invalid block change,
+    # to 0.55 grey, from the colour of a zero error (and a NaN block is drawn the same)
+    block = np.ones_like(valid)
+    block[:, 16:] = False
+    nan_gt = gt.copy()
+    nan_gt[:, 16:] = np.nan
+    a, b, c = (np.asarray(_png(F.error_map(gt, g, v, vmax=4.0, path=tmp_path / f"{k}.png", size_px=(300, 240)))
+                          .convert("RGB")).astype(int)
+               for k, g, v in (("all", gt, None), ("block", gt, block), ("nan", nan_gt, None)))
+    changed = np.abs(a - b).sum(-1) > 0
+    assert changed.mean() > 0.15
+    assert np.abs(b[changed] - 140).max() <= 2 and a[changed].max() < 60  # grey, where a zero error is dark
+    np.testing.assert_array_equal(b, c)
     with pytest.raises(InputError, match="sizes differ"):
         F.error_map(pred[:, 1:], gt, path=tmp_path / "x.png")
 

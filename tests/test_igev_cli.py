@@ -3,6 +3,7 @@ loss, confidence with the max_disp cap share; the init-disparity loss against a 
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -34,11 +35,12 @@ def test_few_step_selftrain_from_the_cli_logs_the_cap_share(tiny_ckpts, name, tm
                "--data", "n=2", "--data", "size=[48,80]", "--out", str(out), "--no-progress",
                "--set", "steps=2", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=1",
                "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=2", "--set", "log_every=1",
-               "--set", "select=last"])
+               "--set", "select=last", "--set", "filters.mode=none"])  # weight 1: a random teacher's soft weights are 0
     assert rc == 0, capsys.readouterr().err
     steps = [r for r in _rows(out) if "loss" in r and r.get("step", 0) >= 1]
     assert steps and all(0.0 <= r["cap_exceed_frac"] <= 1.0 for r in steps)
-    assert all(r["init_loss"] >= 0.0 for r in steps)  # the initial disparity learns from the pseudo-labels too
+    # the initial disparity learns from the pseudo-labels too: its term is part of the loss
+    assert all(0.0 < r["init_loss"] < r["loss"] for r in steps)
     assert (out / "student.safetensors").is_file()
 
 
@@ -56,11 +58,23 @@ def test_train_preset_adds_the_init_disparity_loss(tmp_path, capsys):
 def test_confidence_reports_the_cap_share(tiny_ckpts, capsys):
     rc = main(["confidence", "-c", tiny_ckpts["selective_igev_tiny"], "--dataset", "synthetic",
                "--data", "preset=target_blur", "--data", "n=1", "--data", "size=[48,80]", "--limit", "1",
-               "--no-progress", "--json"])
+               "--scales", "4,1", "--no-progress", "--json"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     assert "dde" in json.loads(captured.out)
-    assert "% of the pixels reach the model's max_disp" in captured.err
+    m = re.search(r"max_disp cap: ([0-9.]+) % of the pixels reach the model's max_disp", captured.err)
+    assert m, captured.err
+    # the share recomputed from the teacher's disparity: pixels whose disparity at the largest scale
+    # (4 here; this random model predicts about 3-10 px) reaches max_disp (32)
+    from cststereo.data.registry import build_dataset
+    from cststereo.models import load_checkpoint
+    from cststereo.selftrain.teacher import FilterConfig, teacher_pass
+
+    s = build_dataset("synthetic", preset="target_blur", n=1, size=[48, 80], labels=False)[0]
+    disp = teacher_pass(load_checkpoint(tiny_ckpts["selective_igev_tiny"]), s.left[None], s.right[None],
+                        FilterConfig(scales=(4.0, 1.0))).disp
+    want = 100 * float((disp * 4 >= 32).float().mean())
+    assert 5 < want < 95 and float(m.group(1)) == pytest.approx(want, abs=0.006)
 
 
 def test_init_disparity_loss_is_the_masked_smooth_l1():

@@ -137,9 +137,18 @@ def test_output_contract_on_odd_sizes(model):
         assert out.aux["disp_prob"].shape == (2, bins, ph, pw)
         assert torch.allclose(out.aux["disp_prob"].sum(1), torch.ones(2, ph, pw), atol=1e-5)
         assert 0 <= float(out.aux["init_disp"].min()) and float(out.aux["init_disp"].max()) <= bins - 1
-    # full-res prediction after each iteration = convex upsampling of that iteration's low-res one:
-    # its mean over the (unpadded) image tracks f * low-res mean closely for every iteration
+    # full-res prediction after each iteration = convex upsampling of that iteration's low-res one
+    # (times f): every pixel lies within f * that map's range, and over the cells inside the image
+    # the means agree
     assert not torch.allclose(out.disp_iters[0], out.disp_iters[-1])
+    pl, _, pt, _ = out.aux["pad"]
+    r0, r1, c0, c1 = -(-pt // f), (pt + 35) // f, -(-pl // f), (pl + 47) // f
+    for low, full in zip(out.aux["disp_lowres_iters"], out.disp_iters[-3:]):
+        span = f * float(low.max() - low.min())
+        assert span > 0.1
+        assert float(full.min()) >= f * float(low.min()) - 1e-4 and float(full.max()) <= f * float(low.max()) + 1e-4
+        inner = full[..., r0 * f - pt:r1 * f - pt, c0 * f - pl:c1 * f - pl]
+        assert float(inner.mean()) == pytest.approx(f * float(low[..., r0:r1, c0:c1].mean()), abs=0.05 * span)
 
 
 def test_default_iterations_follow_the_mode(model):

@@ -6,11 +6,11 @@ import pytest
 import torch
 
 from cststereo.config import replace
-from cststereo.engine.batches import DatasetSpec, StepBatches
+from cststereo.engine.batches import DatasetSpec, StepBatches, step_generator
 from cststereo.engine.selftrain import SelfTrainConfig, SelfTrainStep, selftrain
 from cststereo.models import load_checkpoint
 from cststereo.selftrain.ema import EMATeacher
-from cststereo.selftrain.teacher import FilterConfig
+from cststereo.selftrain.teacher import FilterConfig, teacher_pass
 
 SYN = DatasetSpec("synthetic", {"preset": "target_weak", "n": 3, "size": [48, 80], "seed": 5})
 
@@ -168,7 +168,9 @@ def test_bad_config_is_a_clear_error(init_ckpt, tmp_path, capsys):
     assert "filters.modee" in err and "Traceback" not in err
 
 
-def test_crop_teacher_mode_and_mixed_labelled_batches(init_ckpt):
+def test_crop_teacher_mode_and_mixed_labelled_batches(init_ckpt, monkeypatch):
+    import cststereo.losses as losses
+
     lab = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [48, 80], "seed": 1})
     cfg = _cfg(init_ckpt, teacher_input="crop", crop=[48, 80], labelled=[{"name": lab.name, "kwargs": lab.kwargs}],
                labelled_per_batch=1)
@@ -176,13 +178,26 @@ def test_crop_teacher_mode_and_mixed_labelled_batches(init_ckpt):
     teacher = EMATeacher(student, every=cfg.ema_every)
     unl = StepBatches([SYN.build(labels=False)], [1.0], batch_size=1, transform=None, seed=1, total_steps=2)
     labp = StepBatches([lab.build()], [1.0], batch_size=1, transform=None, seed=2, total_steps=2)
+    seen = {}
+    real_loss = losses.selftrain_loss
+    monkeypatch.setattr(losses, "selftrain_loss",
+                        lambda d, t, w, **k: seen.update(target=t.clone(), weight=w.clone()) or real_loss(d, t, w, **k))
     fn = SelfTrainStep(student, teacher, unl, labp, cfg, torch.device("cpu"))
     loss, logs = fn(0)
     assert torch.isfinite(loss) and loss.requires_grad
     assert 0.0 <= logs["mean_w_soft"] <= 1.0
-    # the labelled sample's weight is 1 wherever GT exists (dense synthetic GT: everywhere)
-    parts = [fn._one(k, d, i, pool, torch.Generator().manual_seed(0)) for k, d, i, pool in fn._items(0)]
+    # the labelled sample's target is its GT and its weight 1 wherever GT exists; the unlabelled
+    # one's the crop teacher's pseudo-label and weight (the crop is the whole 48x80 image)
+    parts = [fn._one(k, d, i, pool, step_generator(cfg.seed, 0, salt=b + 1))
+             for b, (k, d, i, pool) in enumerate(fn._items(0))]
     assert [p[2] is not None for p in parts] == [False, True]
+    gt, valid = parts[1][2], parts[1][3]
+    assert valid.float().mean() > 0.5
+    assert torch.equal(seen["target"][1][valid], gt[valid]) and torch.all(seen["weight"][1][valid] == 1)
+    crop_out = teacher_pass(teacher.module, parts[0][0][None], parts[0][1][None], cfg.filters)
+    assert torch.allclose(seen["target"][0], crop_out.disp[0], atol=1e-5)
+    assert torch.allclose(seen["weight"][0], crop_out.weight[0], atol=1e-6)
+    assert float((seen["target"][1] - seen["target"][0]).abs().mean()) > 0.5  # GT is not the pseudo-label
 
 
 def test_selftrain_bf16_autocast_runs_the_student_in_bf16():
@@ -277,9 +292,7 @@ def test_sgbm_anchors_with_the_teacher_on_the_crops(init_ckpt, monkeypatch):
     pytest.importorskip("cv2")
     import cststereo.losses as losses
     from cststereo import baselines
-    from cststereo.engine.batches import step_generator
     from cststereo.engine.selftrain import _crop_box
-    from cststereo.selftrain.teacher import teacher_pass
 
     ds = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [64, 128], "seed": 3}).build(labels=False)
     student = load_checkpoint(init_ckpt)

@@ -155,9 +155,13 @@ def test_demo_on_user_pairs_with_and_without_gt(tmp_path, few_held_out_scenes):
         assert all("select_anchor" in r for r in log if "select_score" in r)
     else:
         assert res["anchor"] == "none" and "OpenCV is missing" in res["anchor_note"]
-    gt, valid = io.read_disparity(tmp_path / "mine" / "disp" / "000001.pfm")
-    pred = io.read_pfm(tmp_path / "with_gt" / "predictions" / "user_pairs" / "000001_before.pfm")
-    assert pred.shape == gt.shape
+    for tag in ("before", "after"):  # the table's EPE is the mean over the pairs of the saved predictions'
+        epes = []
+        for name in ("000000", "000001"):
+            gt, valid = io.read_disparity(tmp_path / "mine" / "disp" / f"{name}.pfm")
+            pred = io.read_pfm(tmp_path / "with_gt" / "predictions" / "user_pairs" / f"{name}_{tag}.pfm")
+            epes.append(disparity_metrics(pred, gt, valid)["epe"])
+        assert res[tag]["user_pairs"]["epe"] == pytest.approx(np.mean(epes), rel=1e-4)
     assert main(["demo", "--out", str(tmp_path / "no_gt"), *common, "--anchor", "none"]) == 0
     res = json.loads((tmp_path / "no_gt" / "metrics.json").read_text())
     assert set(res["before"]) == {"real_test"} and res["anchor"] == "none"

@@ -80,10 +80,17 @@ def test_middlebury_and_eth3d_submissions_with_timings(trees, capsys):
     out = trees / "sub_mb"
     assert _submit("middlebury", trees / "MiddEval3", out, "--data", "resolution=H", "--name", "MyNet") == 0
     assert "2 pairs: OK" in capsys.readouterr().out
-    for scene in ("Australia", "Crusade"):
-        d = out / "testH" / scene
+    model = load_checkpoint("raft_stereo_tiny-synth")
+
+    def want(sample):  # what predict gives, negatives clipped to 0
+        return np.maximum(predict(model, sample.left[None], sample.right[None], iters=2).disp[0, 0].numpy(), 0)
+
+    mb = build_dataset("middlebury2014", root=trees / "MiddEval3", split="test", resolution="H", labels=False)
+    assert sorted(s.name for s in mb) == ["Australia", "Crusade"]
+    for sample in mb:
+        d = out / "testH" / sample.name
         assert sorted(p.name for p in d.iterdir()) == ["disp0MyNet.pfm", "timeMyNet.txt"]
-        assert io.read_pfm(d / "disp0MyNet.pfm").shape == (H, W)
+        np.testing.assert_allclose(io.read_pfm(d / "disp0MyNet.pfm"), want(sample), atol=1e-5)
         assert 0 < float((d / "timeMyNet.txt").read_text()) < 60
     out = trees / "sub_eth"
     assert _submit("eth3d", trees / "eth3d", out) == 0
@@ -93,8 +100,10 @@ def test_middlebury_and_eth3d_submissions_with_timings(trees, capsys):
     for scene in ("lakeside_1l", "tunnel_2s"):
         m = re.fullmatch(r"runtime (\S+)\n", (out / "low_res_two_view" / f"{scene}.txt").read_text())
         assert m and 0 < float(m.group(1)) < 60
-        d = io.read_pfm(out / "low_res_two_view" / f"{scene}.pfm")
-        assert d.shape == (32, 48) and (d >= 0).all()
+    for sample in build_dataset("eth3d", root=trees / "eth3d", split="test", labels=False):
+        d = io.read_pfm(out / "low_res_two_view" / f"{sample.name}.pfm")
+        assert d.shape == (32, 48)
+        np.testing.assert_allclose(d, want(sample), atol=1e-5)
 
 
 def test_checker_finds_what_the_benchmarks_would_reject(trees, tmp_path, capsys):
