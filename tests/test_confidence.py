@@ -2,6 +2,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from cststereo.engine.confidence import confidence_maps, evaluate_confidence
@@ -36,7 +37,8 @@ def test_evaluate_confidence_structure_and_oracle():
     from cststereo.data.registry import build_dataset
 
     ds = build_dataset("synthetic", preset="source", n=2, size=(48, 80), seed=3)
-    res = evaluate_confidence(create_model("raft_stereo_tiny"), ds, cfg=FilterConfig(iters=3), progress=False)
+    model = create_model("raft_stereo_tiny").eval()
+    res = evaluate_confidence(model, ds, cfg=FilterConfig(iters=3), progress=False)
     f = res["filters"]
     assert set(f) >= {"w_rc", "w_ic", "w_soft", "lrc", "dde", "random", "oracle"}
     assert f["oracle"]["ause"] == 0.0
@@ -46,6 +48,23 @@ def test_evaluate_confidence_structure_and_oracle():
     # the oracle keeps the smallest errors: its curve rises with density
     dens, vals = res["curves"]["oracle"]
     assert np.all(np.diff(vals) >= -1e-9) and dens[-1] == 1.0
+    # each map's keep50_epe is the EPE of its 50 % highest-scored GT pixels, recomputed here from
+    # the teacher pass of each image (brute force: sort, keep ceil(N/2), no tie in float64 scores)
+    from cststereo.engine.confidence import confidence_maps
+    from cststereo.selftrain.teacher import teacher_pass
+
+    cfg = FilterConfig(iters=3, compute_all=True)
+    for j, row in enumerate(res["per_image"]):
+        s = ds[j]
+        t = teacher_pass(model, s.left[None], s.right[None], cfg)
+        gt, m = s.disp[0].numpy(), s.valid[0].numpy() & np.isfinite(s.disp[0].numpy())
+        err = np.abs(t.disp[0, 0].numpy().astype(np.float64) - gt)[m]
+        maps = confidence_maps(t, cfg)
+        for name in ("w_rc", "w_ic", "w_soft", "lrc", "dde"):
+            score = maps[name][0, 0].numpy().astype(np.float64)[m]
+            keep = np.argsort(-score, kind="stable")[:int(np.ceil(0.5 * err.size))]
+            assert row[name]["keep50_epe"] == pytest.approx(err[keep].mean(), rel=1e-5), name
+        assert len({round(row[k]["keep50_epe"], 6) for k in ("w_rc", "w_ic", "lrc", "dde")}) == 4  # distinct maps
 
 
 def test_confidence_cli_writes_json_and_plot(tmp_path, capsys):

@@ -483,7 +483,11 @@ def test_motorcycle_full_and_half():
     assert s.left.shape == (3, 500, 741) and s.disp.shape == (1, 500, 741)
     assert s.nocc is None and s.dataset == "motorcycle"
     invalid = 1.0 - float(s.valid.float().mean())
-    assert invalid == pytest.approx(0.0735, abs=0.001)
+    from skimage import data as skdata
+
+    raw = skdata.stereo_motorcycle()[2]  # the bundled GT itself: +inf where unknown
+    assert 0.05 < invalid == pytest.approx(float((~np.isfinite(raw)).mean()), abs=1e-9)
+    assert np.array_equal(s.disp[0].numpy()[s.valid[0].numpy()], raw[np.isfinite(raw)])
     left, right, disp, valid = _np(s)
     good, bad = _photometric(left, right, disp, valid, -1), _photometric(left, right, disp, valid, +1)
     assert good < 15 and good < 0.4 * bad  # left (x) matches right (x - d), not right (x + d)

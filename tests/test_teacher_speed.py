@@ -44,8 +44,8 @@ def test_upsample_iters_in_training_keeps_gradients(tiny):
     try:
         out = model(left, right, iters=3, upsample_iters=1)
         out.disp.mean().backward()
-        assert model.update_block.mask[2].weight.grad is not None
-        assert model.cnet.conv1.weight.grad is not None
+        for w in (model.update_block.mask[2].weight, model.cnet.conv1.weight):
+            assert w.grad is not None and float(w.grad.abs().sum()) > 0
     finally:
         model.zero_grad(set_to_none=True)
         model.eval()
