@@ -130,7 +130,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     from cststereo.config import replace
     from cststereo.engine.batches import DatasetSpec
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
-    from cststereo.engine.trainer import saved_step
+    from cststereo.engine.trainer import clear_run_dir, saved_step
     from cststereo.models import load_checkpoint
 
     unls = tuple(DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": s})
@@ -152,6 +152,8 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     overrides = {**overrides, **args.overrides}  # --set applies to every run, after the row's own
     cfg = replace(cfg, overrides) if overrides else cfg
     resumed = saved_step(out) if getattr(args, "resume", False) else None
+    if resumed is None:  # a fresh run: the files of an earlier one would mix into its log
+        clear_run_dir(out)
     t0 = time.time()
     paths = selftrain(cfg, out, resume=resumed is not None, progress=False, tensorboard=False)
     seconds = time.time() - t0
@@ -300,7 +302,7 @@ def main() -> None:
     ap.add_argument("--resume", action="store_true",
                     help="continue the runs already in --work (same command): a finished run is only "
                          "evaluated, a stopped one goes on from its last checkpoint, exactly; without it "
-                         "an existing run directory is started again")
+                         "the runs in --work start again (their earlier files removed)")
     ap.add_argument("--out", default="docs/real_adaptation.md")
     ap.add_argument("--json", default="docs/real_adaptation.json")
     args = ap.parse_args()

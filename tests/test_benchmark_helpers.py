@@ -158,3 +158,6 @@ def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_c
     log = (tmp_path / "split" / "cst_seed0" / "log.jsonl").read_text().splitlines()
     assert sum('"select_score"' in line for line in log) == 4  # no check repeated or lost
     assert sum('"wall_seconds"' in line for line in log) == 3  # three calls on one log, none restarted
+    fresh, _ = run("split", 3)  # without --resume the run starts again, its old log removed
+    assert fresh["resumed_from"] is None and [c[0] for c in fresh["checks"]] == [0, 1, 2, 3]
+    assert fresh["last"]["half"]["epe"] == pytest.approx(whole["last"]["half"]["epe"], rel=1e-5)
