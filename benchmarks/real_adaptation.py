@@ -151,7 +151,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
         save_every=args.check_every, log_every=10)
     overrides = {**overrides, **args.overrides}  # --set applies to every run, after the row's own
     cfg = replace(cfg, overrides) if overrides else cfg
-    resumed = saved_step(out) if getattr(args, "resume", False) else None
+    resumed = saved_step(out) if args.resume else None
     if resumed is None:  # a fresh run: the files of an earlier one would mix into its log
         clear_run_dir(out)
     t0 = time.time()

@@ -19,6 +19,22 @@ def _load(name: str):
     return module
 
 
+def _scene_folder(root: Path, scenes: list[str], splits: dict) -> Path:
+    """A folder in the generic layout holding the named bundled real test scenes, with ``splits``."""
+    import json
+    import shutil
+
+    from cststereo.engine import demo
+
+    for sub in ("left", "right", "disp"):
+        (root / sub).mkdir(parents=True)
+        for f in (demo.REAL_DEMO / "test" / sub).iterdir():
+            if f.stem in scenes:
+                shutil.copy(f, root / sub / f.name)
+    (root / "splits.json").write_text(json.dumps(splits))
+    return root
+
+
 def _parser():
     common = _load("_common")
     p = argparse.ArgumentParser(prog="x", exit_on_error=False)
@@ -62,7 +78,6 @@ def test_lowres_floor_restores_a_plane_and_loses_a_step_edge():
 def test_eval_iters_scores_each_inference_scale_like_evaluate(tmp_path, init_ckpt):
     """--infer-scale S is `evaluate(..., scale=S)` on the --scale dataset (not a resized GT)."""
     import json
-    import shutil
 
     from cststereo.data.registry import build_dataset
     from cststereo.engine import demo
@@ -70,12 +85,7 @@ def test_eval_iters_scores_each_inference_scale_like_evaluate(tmp_path, init_ckp
     from cststereo.models import load_checkpoint
 
     scene = sorted((demo.REAL_DEMO / "test" / "left").iterdir())[0].stem
-    for sub in ("left", "right", "disp"):
-        (tmp_path / sub).mkdir()
-        for f in (demo.REAL_DEMO / "test" / sub).iterdir():
-            if f.stem == scene:
-                shutil.copy(f, tmp_path / sub / f.name)
-    (tmp_path / "splits.json").write_text(json.dumps({"train": [scene]}))
+    _scene_folder(tmp_path, [scene], {"train": [scene]})
     out = tmp_path / "r.json"
     assert _load("eval_iters").main(["--root", str(tmp_path), "--model", f"m={init_ckpt}", "--iters", "2",
                                      "--scale", "0.5", "--infer-scale", "1", "2", "--threads", "1",
@@ -110,18 +120,11 @@ def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_c
     """--resume goes on from a run's last checkpoint to the same student as an uninterrupted run,
     and a finished run is only evaluated again (same numbers, no step trained)."""
     import json
-    import shutil
 
     from cststereo.engine import demo
 
-    root = tmp_path / "data"
     scenes = sorted(f.stem for f in (demo.REAL_DEMO / "test" / "left").iterdir())[:3]
-    for sub in ("left", "right", "disp"):
-        (root / sub).mkdir(parents=True)
-        for f in (demo.REAL_DEMO / "test" / sub).iterdir():
-            if f.stem in scenes:
-                shutil.copy(f, root / sub / f.name)
-    (root / "splits.json").write_text(json.dumps({"train": scenes[:1], "test": scenes[1:]}))
+    root = _scene_folder(tmp_path / "data", scenes, {"train": scenes[:1], "test": scenes[1:]})
     ra = _load("real_adaptation")
 
     def run(work, steps, *extra):
@@ -136,8 +139,9 @@ def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_c
             ra.main()
         finally:
             sys.argv = old
-        row = next(r for r in json.loads(out.read_text())["rows"] if r["name"] == "CST (soft)")
-        return row["runs"][0], json.loads(out.read_text())["notes"]
+        result = json.loads(out.read_text())
+        row = next(r for r in result["rows"] if r["name"] == "CST (soft)")
+        return row["runs"][0], result["notes"]
 
     whole, _ = run("whole", 3)
     assert whole["resumed_from"] is None

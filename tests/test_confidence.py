@@ -50,7 +50,6 @@ def test_evaluate_confidence_structure_and_oracle():
     assert np.all(np.diff(vals) >= -1e-9) and dens[-1] == 1.0
     # each map's keep50_epe is the EPE of its 50 % highest-scored GT pixels, recomputed here from
     # the teacher pass of each image (brute force: sort, keep ceil(N/2), no tie in float64 scores)
-    from cststereo.engine.confidence import confidence_maps
     from cststereo.selftrain.teacher import teacher_pass
 
     cfg = FilterConfig(iters=3, compute_all=True)
