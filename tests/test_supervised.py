@@ -46,6 +46,27 @@ def test_resume_with_another_config_is_refused(tmp_path):
         train(_cfg(steps=2, lr=1e-3), tmp_path / "r", resume=True, progress=False, tensorboard=False)
 
 
+def test_a_fresh_run_into_a_folder_holding_a_run_replaces_it(tmp_path):
+    """resume=False into a folder with another run: that run's files go first (with a warning
+    naming its step), so the log holds the new run's steps once and a later resume continues the
+    new run, not the old one; other files in the folder stay."""
+    out = tmp_path / "r"
+    train(_cfg(steps=4, lr=1e-3), out, progress=False, tensorboard=False)
+    (out / "notes.txt").write_text("mine")
+    with pytest.warns(UserWarning, match="saved at step 4.*removed"):
+        train(_cfg(steps=3), out, progress=False, tensorboard=False, stop_after=2)
+    def logged():  # the step of each training row (the end of a call adds a wall_seconds row)
+        return [r["step"] for r in map(json.loads, (out / "log.jsonl").read_text().splitlines()) if "loss" in r]
+
+    assert logged() == [1, 2]
+    assert (out / "notes.txt").read_text() == "mine"
+    resumed = train(_cfg(steps=3), out, resume=True, progress=False, tensorboard=False)
+    straight = train(_cfg(steps=3), tmp_path / "s", progress=False, tensorboard=False)
+    a, b = _sd(resumed), _sd(straight)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert logged() == [1, 2, 3]
+
+
 def test_batches_depend_on_step_only():
     ds = DATA.build()
     t = build_transform(_cfg().augment)

@@ -496,6 +496,10 @@ def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool) -> Path:
     A resume needs the saved trainer state and the same config, except ``steps`` (a run may be
     extended) and ``device``; anything else would not continue the run exactly, so it is refused
     naming the keys that differ. The config of a resume is saved again (its steps may be new).
+    A fresh run into a folder that already holds one removes that run's files first, with a
+    warning (:func:`clear_run_dir`; other files stay): its log rows would otherwise be mixed
+    with the new run's and its trainer state resumed later as if it were the new run's. (The
+    CLI refuses such a folder unless ``--overwrite`` is given.)
     """
     import json
 
@@ -504,6 +508,15 @@ def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool) -> Path:
         if not has_state(out):
             raise ConfigError(f"--resume: no trainer state in {out}; run without --resume to start")
         check_resume_config(out, cfg_dict)
+    elif holds_run(out):
+        try:
+            step = saved_step(out)
+        except Exception:  # a damaged state: it goes with the rest
+            step = None
+        removed = clear_run_dir(out)
+        warnings.warn(f"{out} held another run{f' (saved at step {step})' if step is not None else ''}: "
+                      f"its files were removed to start afresh ({', '.join(removed)}); pass "
+                      "resume=True to continue a run instead", stacklevel=4)
     (out / "config.json").write_text(json.dumps(cfg_dict, indent=2))
     return state_path
 
