@@ -39,6 +39,29 @@ def test_sgbm_is_accurate_on_an_exact_synthetic_pair():
 
 
 @pytest.mark.skipif(not baselines.have_opencv(), reason="opencv-python-headless is not installed")
+def test_a_larger_uniqueness_ratio_keeps_fewer_and_cleaner_matches():
+    """uniqueness (OpenCV's uniquenessRatio) removes matches: almost none appear and almost all of
+    the kept ones keep their disparity (OpenCV's left-right check sees the removals, so not all),
+    and on an exact synthetic pair the removed ones are wrong far more often than the kept."""
+    from cststereo.data.synthetic import render_pair
+
+    p = render_pair("source", 128, 256, seed=5, degrade=True)
+    maps = {u: baselines.sgbm_disparity(p["left"], p["right"], float(p["disp"].max()), fill=False, uniqueness=u)
+            for u in (10, 30)}
+    k10, k30 = np.isfinite(maps[10]), np.isfinite(maps[30])
+    assert (k30 & ~k10).mean() < 0.001
+    both = k10 & k30
+    assert (maps[30][both] == maps[10][both]).mean() > 0.97
+    gone = k10 & ~k30
+    assert gone.mean() > 0.005
+    wrong = np.abs(maps[10] - p["disp"]) > 2
+    assert wrong[gone].mean() > 5 * wrong[k30].mean()  # measured 47 % against 2.8 %
+    for bad in (-1, 101, 2.5):
+        with pytest.raises(InputError, match="uniqueness"):
+            baselines.sgbm_disparity(p["left"], p["right"], 16, uniqueness=bad)
+
+
+@pytest.mark.skipif(not baselines.have_opencv(), reason="opencv-python-headless is not installed")
 def test_sgbm_at_scale_searches_the_scaled_range_and_answers_in_the_samples_pixels(monkeypatch):
     import torch
 

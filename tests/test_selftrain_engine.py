@@ -257,7 +257,7 @@ def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_
 
     ranges = []
     real_anchor = st.sgbm_anchor
-    monkeypatch.setattr(st, "sgbm_anchor", lambda l, r, m: ranges.append(m) or real_anchor(l, r, m))
+    monkeypatch.setattr(st, "sgbm_anchor", lambda l, r, m, **kw: ranges.append(m) or real_anchor(l, r, m, **kw))
     class Far(torch.nn.Module):  # a very different teacher: 40 px everywhere
         eval_iters = 3
 
@@ -283,6 +283,39 @@ def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_
                        torch.device("cpu"))
     loss, logs = fn(0)
     assert torch.isfinite(loss) and 0.0 < logs["anchor_frac"] < 1.0
+
+
+def test_a_stricter_anchor_uniqueness_keeps_a_subset_of_the_same_anchors(init_ckpt):
+    """anchor_uniqueness reaches SGBM through the step's labeller: a larger ratio leaves out
+    pixels (the teacher labels them instead), adds almost none and keeps almost every kept
+    pixel's disparity (OpenCV's left-right check sees the removals); values outside 0..100 are
+    refused."""
+    pytest.importorskip("cv2")
+    ds = DatasetSpec("synthetic", {"preset": "source", "n": 1, "size": [64, 128], "seed": 3}).build(labels=False)
+    s = ds[0]
+    student = load_checkpoint(init_ckpt)
+    pool = StepBatches([ds], [1.0], batch_size=1, transform=None, seed=1, total_steps=1)
+    got = {}
+    for u in (10, 40):
+        fn = SelfTrainStep(student, EMATeacher(student, every=2), pool, None,
+                           _cfg(init_ckpt, anchor="sgbm", anchor_uniqueness=u, crop=[48, 96]), torch.device("cpu"))
+        got[u] = (fn.labeller(("u", 0, 0), s.left, s.right), fn.labeller.anchor_for(("u", 0, 0), s.left, s.right))
+    (m10, a10), (m40, a40) = got[10], got[40]
+    ok10, ok40 = torch.isfinite(a10), torch.isfinite(a40)
+    assert float((ok40 & ~ok10).float().mean()) < 0.002  # almost nothing new
+    assert int(ok10.sum()) - int(ok40.sum()) > 0.01 * ok10.numel()  # some anchors left out (2 %)
+    both = ok10 & ok40
+    assert float((a40[both] == a10[both]).float().mean()) > 0.97  # the kept ones unchanged
+    from cststereo.engine.selftrain import PseudoLabeller
+
+    plain = PseudoLabeller(EMATeacher(student, every=2), _cfg(init_ckpt).filters, torch.device("cpu"))(
+        ("u", 0, 0), s.left, s.right)
+    gone = ok10 & ~ok40  # anchored at 10, the teacher's label at 40
+    assert torch.equal(m10["disp"][gone], a10[gone]) and torch.equal(m40["disp"][gone], plain["disp"][gone])
+    assert torch.equal(m40["anchored"], ok40.float())
+    for bad in (-1, 101, 2.5, True):
+        with pytest.raises(Exception, match="anchor_uniqueness"):
+            _cfg(init_ckpt, anchor="sgbm", anchor_uniqueness=bad)
 
 
 def test_sgbm_anchors_with_the_teacher_on_the_crops(init_ckpt, monkeypatch):

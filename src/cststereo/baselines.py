@@ -31,13 +31,16 @@ def require_opencv(what: str = "SGBM"):
 
 
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float, *, block: int = 5,
-                   fill: bool = True) -> np.ndarray:
+                   fill: bool = True, uniqueness: int = 10) -> np.ndarray:
     """SGBM (3-way) disparity of the left view, H,W float32 px, positive.
 
     left, right: H,W,3 uint8 RGB. ``max_disp`` sets ``numDisparities`` (10 % margin, a multiple of
-    16); ``P1 = 8 * 3 * block**2``, ``P2 = 32 * 3 * block**2``, uniqueness 10, speckle window 100
-    (range 2), left-right check 1 px. With ``fill`` the pixels SGBM leaves invalid get the
-    background value of their row (:func:`fill_holes`), so every pixel has a disparity.
+    16); ``P1 = 8 * 3 * block**2``, ``P2 = 32 * 3 * block**2``, speckle window 100 (range 2),
+    left-right check 1 px, uniqueness ratio ``uniqueness`` (OpenCV's ``uniquenessRatio``, %: a
+    pixel is left invalid unless its best cost beats the second best, more than one disparity
+    away, by that margin; larger: fewer, cleaner matches). With ``fill`` the pixels SGBM leaves
+    invalid get the background value of their row (:func:`fill_holes`), so every pixel has a
+    disparity.
     """
     cv2 = require_opencv()
     left, right = np.asarray(left), np.asarray(right)
@@ -47,10 +50,12 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float, *, bloc
         raise InputError(f"SGBM needs uint8 images, got {left.dtype} and {right.dtype}")
     if not (math.isfinite(max_disp) and max_disp > 0):
         raise InputError(f"SGBM: max_disp must be a positive number, got {max_disp}")
+    if not (isinstance(uniqueness, (int, np.integer)) and 0 <= uniqueness <= 100):
+        raise InputError(f"SGBM: uniqueness is a whole percentage in 0..100, got {uniqueness!r}")
     ndisp = max(16, int(math.ceil(max_disp * 1.1 / 16.0)) * 16)
     sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=ndisp, blockSize=block,
                                  P1=8 * 3 * block ** 2, P2=32 * 3 * block ** 2, disp12MaxDiff=1,
-                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 uniquenessRatio=int(uniqueness), speckleWindowSize=100, speckleRange=2,
                                  mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
     bgr_l, bgr_r = np.ascontiguousarray(left[..., ::-1]), np.ascontiguousarray(right[..., ::-1])
     disp = sgbm.compute(bgr_l, bgr_r).astype(np.float32) / 16.0
@@ -103,10 +108,10 @@ def _gt_range(sample) -> float:
     return float(gt[ok].max())
 
 
-def sgbm_views(left, right, max_disp: float, *, fill: bool = True) -> np.ndarray:
+def sgbm_views(left, right, max_disp: float, *, fill: bool = True, uniqueness: int = 10) -> np.ndarray:
     """:func:`sgbm_disparity` of two 3,H,W float tensors with values 0..255 (the project's views)."""
     to_u8 = lambda t: t.detach().cpu().permute(1, 2, 0).numpy().round().clip(0, 255).astype(np.uint8)  # noqa: E731
-    return sgbm_disparity(to_u8(left), to_u8(right), max_disp, fill=fill)
+    return sgbm_disparity(to_u8(left), to_u8(right), max_disp, fill=fill, uniqueness=uniqueness)
 
 
 def range_from_prediction(pred) -> float:

@@ -20,8 +20,10 @@ Every ablation of the paper is a config value (use --set):
   one that changes them only by rounding: compile_teacher=true (torch.compile, minutes of
   compiling per teacher input size; pays with teacher_input=crop, docs/speed.md)
   not in the paper: anchor=sgbm (OpenCV SGBM's checked disparities replace the pseudo-labels
-  where SGBM has one, weight anchor_weight, with either teacher_input; the label-free selection
-  also counts disagreement with them unless select_anchors=false; needs opencv-python-headless)
+  where SGBM has one, weight anchor_weight, with either teacher_input; anchor_uniqueness=N is
+  SGBM's uniqueness ratio for them, 10: larger keeps fewer, cleaner anchors; the label-free
+  selection also counts disagreement with them unless select_anchors=false; needs
+  opencv-python-headless)
 
 The run ends by naming the checkpoint to use next and why. An --out that already holds a run
 is refused unless --resume (continue it; alone it reads the saved config, --set steps=N

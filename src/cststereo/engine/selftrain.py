@@ -104,6 +104,10 @@ class SelfTrainConfig(OptimConfig):
     # SGBM runs once per image, its range from the start model's prediction (labels never read)
     anchor: Literal["none", "sgbm"] = "none"
     anchor_weight: float = 1.0
+    # SGBM's uniqueness ratio for the anchors (%, OpenCV's uniquenessRatio): a larger one leaves
+    # out more ambiguous matches (fewer, cleaner anchors; the teacher labels the pixels left out).
+    # 10 is the SGBM baseline's setting (docs/anchors.md "Stricter anchors")
+    anchor_uniqueness: int = 10
     # with anchors, select=unsupervised also counts the share of the anchored pixels of its images
     # where the student disagrees with the anchor (selection.py; False: the photometric score alone)
     select_anchors: bool = True
@@ -140,6 +144,10 @@ class SelfTrainConfig(OptimConfig):
                               "select=last has no score: use select=unsupervised or select=val")
         if self.anchor != "none" and not self.anchor_weight > 0:
             raise ConfigError(f"anchor_weight must be > 0, got {self.anchor_weight}")
+        if not (isinstance(self.anchor_uniqueness, int) and not isinstance(self.anchor_uniqueness, bool)
+                and 0 <= self.anchor_uniqueness <= 100):
+            raise ConfigError("anchor_uniqueness is SGBM's uniqueness ratio, a whole percentage in "
+                              f"0..100; got {self.anchor_uniqueness!r}")
         if self.teacher_max_pixels < 0:
             raise ConfigError(f"teacher_max_pixels must be >= 0 (0: no bound), got {self.teacher_max_pixels}")
         if 0 < self.teacher_max_pixels < 64 * 64:
@@ -164,7 +172,7 @@ class PseudoLabeller:
 
     def __init__(self, teacher: EMATeacher, cfg: FilterConfig, device: torch.device, cache: bool = True,
                  anchor: str = "none", anchor_weight: float = 1.0, compile: bool = False,
-                 max_pixels: int = 0):
+                 max_pixels: int = 0, anchor_uniqueness: int = 10):
         self.teacher = teacher
         self.max_pixels = int(max_pixels)  # 0: the teacher sees every image at its own size
         # what the teacher passes call: the EMA module itself or its compiled wrapper (which reads
@@ -174,6 +182,7 @@ class PseudoLabeller:
         self.device = device
         self.cache_enabled = cache
         self.anchor, self.anchor_weight = anchor, float(anchor_weight)
+        self.anchor_uniqueness = int(anchor_uniqueness)
         self._cache: dict[tuple, dict[str, torch.Tensor]] = {}
         self._anchors: dict[tuple, torch.Tensor] = {}  # per image, whatever the teacher's version
         # the anchors' search ranges come from the START model (the teacher as it is now, before a
@@ -225,7 +234,8 @@ class PseudoLabeller:
         if key not in self._anchors:
             if teacher_disp is None or self.teacher.version != 0:
                 teacher_disp = full_prediction(self._start, left, right, self.device, self.cfg.iters)
-            self._anchors[key] = sgbm_anchor(left, right, anchor_range(teacher_disp)).to(self.device)
+            self._anchors[key] = sgbm_anchor(left, right, anchor_range(teacher_disp),
+                                             uniqueness=self.anchor_uniqueness).to(self.device)
         return self._anchors[key]
 
 
@@ -278,12 +288,13 @@ def in_view(disp: torch.Tensor) -> torch.Tensor:
     return (cols - disp >= 0).to(disp.dtype)
 
 
-def sgbm_anchor(left: torch.Tensor, right: torch.Tensor, max_disp: float) -> torch.Tensor:
+def sgbm_anchor(left: torch.Tensor, right: torch.Tensor, max_disp: float, uniqueness: int = 10) -> torch.Tensor:
     """OpenCV SGBM's left-right-checked disparity of one unlabelled pair (3,H,W views), 1,H,W,
-    NaN where SGBM has none, searched up to ``max_disp`` (see :func:`anchor_range`)."""
+    NaN where SGBM has none, searched up to ``max_disp`` (see :func:`anchor_range`) with
+    uniqueness ratio ``uniqueness``."""
     from cststereo.baselines import sgbm_views
 
-    return torch.from_numpy(sgbm_views(left, right, max_disp, fill=False))[None]
+    return torch.from_numpy(sgbm_views(left, right, max_disp, fill=False, uniqueness=uniqueness))[None]
 
 
 _warned_small: set[str] = set()
@@ -335,7 +346,8 @@ class SelfTrainStep:
         self.unlabelled, self.labelled = unlabelled, labelled
         self.labeller = PseudoLabeller(teacher, cfg.filters, device, cache=cfg.cache, anchor=cfg.anchor,
                                        anchor_weight=cfg.anchor_weight, compile=cfg.compile_teacher,
-                                       max_pixels=cfg.teacher_max_pixels)
+                                       max_pixels=cfg.teacher_max_pixels,
+                                       anchor_uniqueness=cfg.anchor_uniqueness)
         self.iters = cfg.train_iters or unwrap(student).train_iters
         self.dist = dist
 
