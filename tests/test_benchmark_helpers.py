@@ -4,6 +4,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -165,3 +166,48 @@ def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_c
     fresh, _ = run("split", 3)  # without --resume the run starts again, its old log removed
     assert fresh["resumed_from"] is None and [c[0] for c in fresh["checks"]] == [0, 1, 2, 3]
     assert fresh["last"]["half"]["epe"] == pytest.approx(whole["last"]["half"]["epe"], rel=1e-5)
+
+
+def test_anchor_quality_scores_by_hand():
+    aq = _load("anchor_quality")
+    gt = np.array([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0]])
+    ok = np.array([[True, True, True, True], [True, True, True, False]])
+    anchor = np.array([[1.5, np.nan, 6.0, 4.0], [np.nan, 3.0, 7.0, 0.0]])  # 2 wrong of 5 on ok
+    got = aq.anchor_scores(anchor, gt, ok)
+    assert got["coverage"] == pytest.approx(100 * 5 / 7)
+    assert got["epe"] == pytest.approx((0.5 + 3.0 + 0.0 + 3.0 + 0.0) / 5)
+    assert got["bad2"] == pytest.approx(40.0) and got["bad1"] == pytest.approx(40.0)
+    assert got["wrong_per_100"] == pytest.approx(100 * 2 / 7)
+    none = aq.anchor_scores(np.full_like(gt, np.nan), gt, ok)
+    assert none["coverage"] == 0.0 and np.isnan(none["epe"])
+
+
+def test_anchor_quality_scores_the_anchors_self_training_takes(tmp_path, init_ckpt):
+    """Per uniqueness ratio: the anchors PseudoLabeller would use (range from the start model's
+    prediction), scored on the scene's GT; a stricter ratio covers fewer pixels."""
+    pytest.importorskip("cv2")
+    import json
+
+    from cststereo import metrics as M
+    from cststereo.data.registry import build_dataset
+    from cststereo.engine.demo import REAL_DEMO
+    from cststereo.engine.selftrain import EMATeacher, PseudoLabeller
+    from cststereo.models import load_checkpoint
+    from cststereo.selftrain.teacher import FilterConfig
+
+    scene = sorted((REAL_DEMO / "test" / "left").iterdir())[0].stem
+    _scene_folder(tmp_path, [scene], {"train": [scene]})
+    out = tmp_path / "q.json"
+    assert _load("anchor_quality").main(["--root", str(tmp_path), "--model", str(init_ckpt), "--scale", "1",
+                                         "--uniqueness", "10", "40", "--json", str(out)]) == 0
+    table = json.loads(out.read_text())["scales"]["1.0"]
+    s = build_dataset("folder", root=str(tmp_path), split="train", scale=1.0)[0]
+    gt = s.disp[0].numpy()
+    ok = M.metric_mask(gt, s.valid[0].numpy() if s.valid is not None else None)
+    lab = PseudoLabeller(EMATeacher(load_checkpoint(init_ckpt)), FilterConfig(), torch.device("cpu"),
+                         anchor="sgbm", anchor_uniqueness=40)
+    a = lab.anchor_for(("u", 0, 0), s.left, s.right)[0].numpy()
+    has = ok & np.isfinite(a)
+    assert table["40"]["coverage"] == pytest.approx(100 * has.sum() / ok.sum(), rel=1e-6)
+    assert table["40"]["epe"] == pytest.approx(float(np.abs(a - gt)[has].mean()), rel=1e-5)
+    assert table["40"]["coverage"] < table["10"]["coverage"]
