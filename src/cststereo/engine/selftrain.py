@@ -106,7 +106,8 @@ class SelfTrainConfig(OptimConfig):
     anchor_weight: float = 1.0
     # SGBM's uniqueness ratio for the anchors (%, OpenCV's uniquenessRatio): a larger one leaves
     # out more ambiguous matches (fewer, cleaner anchors; the teacher labels the pixels left out).
-    # 10 is the SGBM baseline's setting (docs/anchors.md "Stricter anchors")
+    # 10 is the SGBM baseline's setting; 30 (42 % fewer wrong anchors) gained a little on `train`
+    # and lost on `test` (docs/anchors.md "Stricter anchors")
     anchor_uniqueness: int = 10
     # with anchors, select=unsupervised also counts the share of the anchored pixels of its images
     # where the student disagrees with the anchor (selection.py; False: the photometric score alone)
