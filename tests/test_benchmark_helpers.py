@@ -211,3 +211,47 @@ def test_anchor_quality_scores_the_anchors_self_training_takes(tmp_path, init_ck
     assert table["40"]["coverage"] == pytest.approx(100 * has.sum() / ok.sum(), rel=1e-6)
     assert table["40"]["epe"] == pytest.approx(float(np.abs(a - gt)[has].mean()), rel=1e-5)
     assert table["40"]["coverage"] < table["10"]["coverage"]
+
+
+def test_anchor_gap_edge_mask_by_hand():
+    """A GT step of 3 px between columns 4 and 5 marks both columns, grown by the radius; a
+    1 px ramp (no step above 1 px) and a step next to an invalid pixel mark nothing."""
+    ag = _load("anchor_gap")
+    gt = np.zeros((9, 12))
+    gt[:, 5:] = 3.0
+    ok = np.ones_like(gt, bool)
+    m = ag.edge_mask(gt, ok, radius=2)
+    assert m[:, 2:8].all() and not m[:, :2].any() and not m[:, 8:].any()  # columns 4-5, +- 2
+    ramp = np.tile(np.arange(12.0), (9, 1))  # neighbours 1 px apart: not an edge
+    assert not ag.edge_mask(ramp, ok).any()
+    hole = ok.copy()
+    hole[:, 4] = False  # the step's left pixel invalid: no valid pair across the step
+    assert not ag.edge_mask(gt, hole).any()
+    rows = np.zeros((10, 4))
+    rows[6:] = 5.0  # a vertical step: rows 5 and 6, grown by 1
+    assert ag.edge_mask(rows, np.ones_like(rows, bool), radius=1).any(axis=1).tolist() == \
+        [False] * 4 + [True] * 4 + [False] * 2
+
+
+def test_anchor_gap_edges_split_the_matched_pixels(tmp_path, init_ckpt):
+    """--edges: on one scene the near-edge and away-from-edge regions partition SGBM's matched
+    pixels, so their bad-2 and EPE, weighted by their shares, give the matched region's."""
+    pytest.importorskip("cv2")
+    import json
+
+    from cststereo.engine.demo import REAL_DEMO
+
+    scene = sorted((REAL_DEMO / "test" / "left").iterdir())[0].stem
+    _scene_folder(tmp_path, [scene], {"test": [scene]})
+    out = tmp_path / "g.json"
+    assert _load("anchor_gap").main(["--root", str(tmp_path), "--model", f"m={init_ckpt}", "--scale", "1",
+                                     "--edges", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())["scales"]["1.0"]
+    near, away = r["matched_near_edges_share"], r["matched_share"] - r["matched_near_edges_share"]
+    assert 0.02 < near < r["matched_share"] - 0.02
+    for model in ("SGBM", "m"):
+        t = r["table"][model]
+        for k in ("epe", "bad2"):
+            mixed = (near * t["matched, near edges"][k] + away * t["matched, away from edges"][k]) / (near + away)
+            assert t["matched"][k] == pytest.approx(mixed, rel=1e-6)
+    assert r["table"]["SGBM"]["matched, near edges"]["bad2"] > r["table"]["SGBM"]["matched, away from edges"]["bad2"]
