@@ -130,7 +130,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     from cststereo.config import replace
     from cststereo.engine.batches import DatasetSpec
     from cststereo.engine.selftrain import SelfTrainConfig, selftrain
-    from cststereo.engine.trainer import clear_run_dir, saved_step
+    from cststereo.engine.trainer import saved_step
     from cststereo.models import load_checkpoint
 
     unls = tuple(DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": s})
@@ -151,9 +151,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
         save_every=args.check_every, log_every=10)
     overrides = {**overrides, **args.overrides}  # --set applies to every run, after the row's own
     cfg = replace(cfg, overrides) if overrides else cfg
-    resumed = saved_step(out) if args.resume else None
-    if resumed is None:  # a fresh run: the files of an earlier one would mix into its log
-        clear_run_dir(out)
+    resumed = saved_step(out) if args.resume else None  # a fresh run: selftrain clears ``out`` first
     t0 = time.time()
     paths = selftrain(cfg, out, resume=resumed is not None, progress=False, tensorboard=False)
     seconds = time.time() - t0
