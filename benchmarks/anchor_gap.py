@@ -88,7 +88,7 @@ def main(argv=None) -> int:
             if args.edges:
                 edge = edge_mask(gt, ok)
                 masks.update({EDGE_REGIONS[0]: ok & matched & edge, EDGE_REGIONS[1]: ok & matched & ~edge})
-                edge_share.append(float((ok & matched & edge).sum() / ok.sum()))
+                edge_share.append(float(masks[EDGE_REGIONS[0]].sum() / ok.sum()))
             share.append(float(masks["matched"].sum() / ok.sum()))
             preds = {"SGBM": fill_holes(np.nan_to_num(raw, nan=0.0))}
             for n, m in models.items():
