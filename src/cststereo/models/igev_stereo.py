@@ -124,6 +124,19 @@ class IGEVStereo(StereoModel):
         """Put every BatchNorm2d in eval mode; the BatchNorm3d layers keep training (the authors' recipe)."""
         freeze_batchnorm2d(self)
 
+    def set_max_disp(self, max_disp: int) -> None:
+        """Change the geometry volume's range to ``max_disp`` px (a multiple of 32), in place.
+
+        No weight depends on the number of disparity bins (the volume's layers are 3-D convolutions
+        along it and the classifier a soft-argmax over it), so a checkpoint trained with one range
+        runs with another; the config (and so a saved checkpoint) records the new one. A range
+        wider than the one trained with is only worth it after training with it: on views whose
+        disparities stay inside the old range the extra bins cost accuracy until then
+        (docs/anchors.md).
+        """
+        _validate({**self.config, "max_disp": max_disp})
+        self.config["max_disp"] = self.max_disp = max_disp
+
     # ------------------------------------------------------------------ public API
     def forward(self, left, right, iters=None, disp_init=None, upsample_iters=None):
         """As :meth:`StereoModel.forward`. With ``upsample_iters`` given in eval mode (a caller that
