@@ -123,7 +123,8 @@ def test_corrupt_last_state_falls_back_to_previous_with_a_warning(tmp_path, refe
 
 def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
     """config.json of runs saved before amp / max_nonfinite_in_a_row / compile_teacher /
-    select_tolerance / schedule_pad / freeze_bn / mask_out_of_view / anchor_uniqueness existed still resumes
+    select_tolerance / schedule_pad / freeze_bn / mask_out_of_view / anchor_uniqueness /
+    volume_max_disp existed still resumes
     (select_tolerance and max_nonfinite_in_a_row with any value now, the others with their old
     behaviour only)."""
     from cststereo.config import replace, to_dict
@@ -134,7 +135,8 @@ def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
     cfg = to_dict(SelfTrainConfig(init="x"))
     old = {k: v for k, v in cfg.items()
            if k not in ("amp", "max_nonfinite_in_a_row", "compile_teacher", "select_tolerance",
-                        "schedule_pad", "freeze_bn", "mask_out_of_view", "anchor_uniqueness")}
+                        "schedule_pad", "freeze_bn", "mask_out_of_view", "anchor_uniqueness",
+                        "volume_max_disp")}
     (tmp_path / "config.json").write_text(json.dumps(old))
     assert check_resume_config(tmp_path, cfg) == old
     assert check_resume_config(tmp_path, {**cfg, "max_nonfinite_in_a_row": 3}) == old  # may change
@@ -149,6 +151,8 @@ def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
         check_resume_config(tmp_path, {**cfg, "mask_out_of_view": True})
     with pytest.raises(ConfigError, match=r"anchor_uniqueness \('<absent>' saved, 30 now\)"):
         check_resume_config(tmp_path, {**cfg, "anchor_uniqueness": 30})
+    with pytest.raises(ConfigError, match=r"volume_max_disp \('<absent>' saved, 192 now\)"):
+        check_resume_config(tmp_path, {**cfg, "volume_max_disp": 192})
     with pytest.raises(ConfigError, match=r"amp \('<absent>' saved, 'bf16' now\)"):
         check_resume_config(tmp_path, to_dict(replace(SelfTrainConfig(init="x"), {"amp": "bf16"})))
 

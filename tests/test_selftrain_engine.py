@@ -385,6 +385,25 @@ def test_freeze_bn_keeps_the_students_batchnorm2d_statistics(freeze):
         assert all(m.training for m in bn2) and sum(moved2) > len(bn2) // 2
 
 
+def test_volume_max_disp_widens_the_students_geometry_volume(tmp_path, init_ckpt):
+    """volume_max_disp=128 on the shipped tiny Selective-IGEV (96 px): the run's student, its
+    teacher and the checkpoints it saves all have a 128 px volume (32 bins); 0 keeps the
+    checkpoint's; other values are refused, and so is the key for a model without a volume."""
+    spec = DatasetSpec("synthetic", {"preset": "target_weak", "n": 2, "size": [64, 128], "seed": 5})
+    cfg = replace(_cfg("selective_igev_tiny-synth", volume_max_disp=128, steps=1, save_every=1, ema_every=1),
+                  {"datasets": (spec,), "crop": (64, 128), "select": "last"})
+    paths = selftrain(cfg, tmp_path / "wide", progress=False, tensorboard=False)
+    for key in ("student", "teacher", "best_student"):
+        m = load_checkpoint(paths[key])
+        assert m.max_disp == 128 and m.config["max_disp"] == 128, key
+    assert load_checkpoint("selective_igev_tiny-synth").max_disp == 96  # the start checkpoint is untouched
+    for bad in (100, -32, True):
+        with pytest.raises(Exception, match="volume_max_disp"):
+            _cfg(init_ckpt, volume_max_disp=bad)
+    with pytest.raises(Exception, match="volume_max_disp is for models with a geometry volume"):
+        selftrain(_cfg(init_ckpt, volume_max_disp=128), tmp_path / "raft", progress=False, tensorboard=False)
+
+
 def test_in_view_marks_matches_inside_the_right_view():
     """in_view: a left pixel at column c with disparity d has its match at c - d; 1 where that is
     >= 0, 0 left of the view and where the disparity is not finite."""

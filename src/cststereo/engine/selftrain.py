@@ -116,6 +116,12 @@ class SelfTrainConfig(OptimConfig):
     # < label disparity): the student sees no match for them in its input, only the teacher (on
     # the full image) or SGBM did; False: they count as every other pixel (the paper's loss)
     mask_out_of_view: bool = False
+    # IGEV-family students (IGEV-Stereo, Selective-IGEV): the geometry volume's range in px (a
+    # multiple of 32) for student and teacher from the start; 0 keeps the checkpoint's. No weight
+    # depends on it, so a wider range than the checkpoint's (e.g. 192 for the tiny models' 96)
+    # lets them learn disparities beyond it, as self-training on enlarged views needs
+    # (docs/anchors.md "A wider geometry volume")
+    volume_max_disp: int = 0
     seed: int = 0
     save_every: int = 500
     log_every: int = 10
@@ -149,6 +155,10 @@ class SelfTrainConfig(OptimConfig):
                 and 0 <= self.anchor_uniqueness <= 100):
             raise ConfigError("anchor_uniqueness is SGBM's uniqueness ratio, a whole percentage in "
                               f"0..100; got {self.anchor_uniqueness!r}")
+        vmd = self.volume_max_disp
+        if isinstance(vmd, bool) or not isinstance(vmd, int) or vmd < 0 or vmd % 32:
+            raise ConfigError(f"volume_max_disp is the geometry volume's range in px, 0 (the checkpoint's) "
+                              f"or a positive multiple of 32; got {vmd!r}")
         if self.teacher_max_pixels < 0:
             raise ConfigError(f"teacher_max_pixels must be >= 0 (0: no bound), got {self.teacher_max_pixels}")
         if 0 < self.teacher_max_pixels < 64 * 64:
@@ -477,6 +487,11 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
         require_opencv("anchor=sgbm")
     torch.manual_seed(cfg.seed)
     student = load_checkpoint(cfg.init, model=cfg.model, device=str(device))
+    if cfg.volume_max_disp:
+        if not hasattr(student, "set_max_disp"):
+            raise ConfigError(f"volume_max_disp is for models with a geometry volume (IGEV-Stereo, "
+                              f"Selective-IGEV); {cfg.init!r} is a {type(student).__name__}: leave it 0")
+        student.set_max_disp(cfg.volume_max_disp)
     n_lab = cfg.labelled_per_batch
     unl = _pool(cfg.datasets, cfg, labels=False, batch=cfg.batch_size - n_lab, salt=1)
     lab = _pool(cfg.labelled, cfg, labels=True, batch=n_lab, salt=2)
