@@ -54,10 +54,12 @@ from _common import git_commit, selftrain_overrides
 SIZES = (("stored", 1.0, 1.0), ("half", 0.5, 1.0))  # (column, dataset scale, inference scale)
 
 
-def sizes(half_infer: float = 1.0) -> tuple[tuple[str, float, float], ...]:
+def sizes(half_infer: float = 1.0, stored_infer: float = 1.0) -> tuple[tuple[str, float, float], ...]:
     """The evaluated sizes: stored and half, plus the half-size views predicted at ``half_infer``
-    times their size (``--half-infer-scale``; ``cststereo evaluate --scale``) when it is not 1."""
-    extra = ((f"half x{half_infer:g}", 0.5, half_infer),) if half_infer != 1 else ()
+    times their size (``--half-infer-scale``; ``cststereo evaluate --scale``) and the stored-size
+    views at ``stored_infer`` times theirs (``--stored-infer-scale``), each when it is not 1."""
+    extra = tuple((f"{name} x{infer:g}", scale, infer)
+                  for name, scale, infer in (("half", 0.5, half_infer), ("stored", 1.0, stored_infer)) if infer != 1)
     return SIZES + extra
 
 
@@ -170,7 +172,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     for tag, path in (("selected", paths["best_student"]), ("last", paths["student"])):
         model = load_checkpoint(path)
         res[tag] = {name: evaluate_model(model, args.root, "test", s, i)
-                    for name, s, i in sizes(args.half_infer_scale)}
+                    for name, s, i in sizes(args.half_infer_scale, args.stored_infer_scale)}
     return res
 
 
@@ -182,7 +184,7 @@ def _mean_spread(vals: list[float]) -> tuple[float, float]:
 
 def write_report(path: Path, result: dict) -> None:
     rows = result["rows"]
-    evaluated = sizes(result.get("half_infer_scale", 1.0))
+    evaluated = sizes(result.get("half_infer_scale", 1.0), result.get("stored_infer_scale", 1.0))
     cols = [f"{s} {m}" for s, _, _ in evaluated for m in ("EPE px", "bad-2 %")]
     lines = [
         "# CST domain adaptation on real scenes",
@@ -205,8 +207,8 @@ def write_report(path: Path, result: dict) -> None:
         "",
         "Evaluated on the `test` split (7 scenes of scene families absent from `train`); mean over "
         "scenes of per-scene EPE and bad-2 over all GT pixels; 'stored' = the files' size (disparity "
-        "up to 77 px), 'half' = both views and GT resized by 0.5 ('half xS': those views predicted at "
-        "S times their size and the disparity scored at half size). Self-training rows: mean +- "
+        "up to 77 px), 'half' = both views and GT resized by 0.5 ('half xS', 'stored xS': those views "
+        "predicted at S times their size and the disparity scored at their size). Self-training rows: mean +- "
         "standard deviation over seeds.",
         "",
         "| row | " + " | ".join(cols) + " |",
@@ -295,6 +297,10 @@ def main() -> None:
     ap.add_argument("--half-infer-scale", type=float, default=1.0, metavar="S",
                     help="also score the half-size views predicted at S times their size (cststereo "
                          "evaluate --scale S; SGBM likewise), a column 'half xS'; choose S on train")
+    ap.add_argument("--stored-infer-scale", type=float, default=1.0, metavar="S",
+                    help="also score the stored-size views predicted at S times their size, a column "
+                         "'stored xS' (a student self-trained at that size, e.g. --train-scale 1 1.5 with "
+                         "--set volume_max_disp=192 for the tiny IGEV models); choose S on train")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="runs/real_adaptation", help="directory for the runs")
     ap.add_argument("--resume", action="store_true",
@@ -307,8 +313,9 @@ def main() -> None:
     unknown = [r.strip() for r in args.rows.split(",") if r.strip() and r.strip() not in ROWS]
     if unknown:
         ap.error(f"unknown row(s) {', '.join(unknown)}; choose from {', '.join(ROWS)}")
-    if not args.half_infer_scale > 0:
-        ap.error(f"--half-infer-scale must be > 0, got {args.half_infer_scale}")
+    for flag, value in (("--half-infer-scale", args.half_infer_scale), ("--stored-infer-scale", args.stored_infer_scale)):
+        if not value > 0:
+            ap.error(f"{flag} must be > 0, got {value}")
     args.overrides = selftrain_overrides(ap, args.set)
     torch.set_num_threads(args.threads)
     from cststereo.errors import ConfigError
@@ -320,7 +327,7 @@ def main() -> None:
     notes: list[str] = []
     rows: list[dict] = []
     model = load_checkpoint(args.init)
-    evaluated = sizes(args.half_infer_scale)
+    evaluated = sizes(args.half_infer_scale, args.stored_infer_scale)
     pre = {name: evaluate_model(model, args.root, "test", s, i) for name, s, i in evaluated}
     rows.append({"name": "pretrained", "values": {s: {k: [pre[s][k]] for k in ("epe", "bad2")} for s in pre},
                  "per_scene": {s: pre[s]["per_scene"] for s in pre},
@@ -379,6 +386,7 @@ def main() -> None:
         "ema_decay": args.ema_decay, "lr": args.lr, "check_every": args.check_every, "seeds": args.seeds,
         "source_per_batch": args.source_per_batch, "source_preset": args.source_preset, "notes": notes,
         "overrides": args.overrides, "confidence": confidence, "half_infer_scale": args.half_infer_scale,
+        "stored_infer_scale": args.stored_infer_scale,
     }
     Path(args.json).write_text(json.dumps(result, indent=1, default=float))
     write_report(Path(args.out), result)

@@ -115,6 +115,14 @@ def test_real_adaptation_reports_a_half_size_column_predicted_at_another_scale(t
     text = (tmp_path / "r.md").read_text()
     assert "| row | stored EPE px | stored bad-2 % | half EPE px | half bad-2 % | half x2 EPE px | half x2 bad-2 % |" in text
     assert "| pretrained | 3.00 | 30.00 | 1.50 | 20.00 | 1.25 | 17.50 |" in text
+    # and a stored-size column predicted at 1.5x beside it (a report without the key: no column)
+    assert ra.sizes(2.0, 1.5)[-2:] == (("half x2", 0.5, 2.0), ("stored x1.5", 1.0, 1.5))
+    assert ra.sizes(1.0, 1.5) == ra.SIZES + (("stored x1.5", 1.0, 1.5),)
+    vals["stored x1.5"] = {"epe": [2.5], "bad2": [25.0]}
+    ra.write_report(tmp_path / "r2.md", {**result, "stored_infer_scale": 1.5})
+    text = (tmp_path / "r2.md").read_text()
+    assert "| half x2 bad-2 % | stored x1.5 EPE px | stored x1.5 bad-2 % |" in text
+    assert "| pretrained | 3.00 | 30.00 | 1.50 | 20.00 | 1.25 | 17.50 | 2.50 | 25.00 |" in text
 
 
 def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_ckpt):
