@@ -24,6 +24,9 @@ Every ablation of the paper is a config value (use --set):
   SGBM's uniqueness ratio for them, 10: larger keeps fewer, cleaner anchors; the label-free
   selection also counts disagreement with them unless select_anchors=false; needs
   opencv-python-headless)
+  volume_max_disp=N (IGEV-family students: the geometry volume's range in px, a multiple of 32;
+  0 keeps the checkpoint's, 96 for the tiny models; give 192 to self-train on views enlarged
+  past that, e.g. --scale 1 1.5, docs/anchors.md)
 
 The run ends by naming the checkpoint to use next and why. An --out that already holds a run
 is refused unless --resume (continue it; alone it reads the saved config, --set steps=N
