@@ -17,6 +17,10 @@ Variants (all with batch 4 crops of 96x192, the defaults of ``SelfTrainConfig`` 
   anchored-mixed  mixed, with the anchors
   anchored-mixed-stored2  (not run by default) anchored-mixed with the stored-size images drawn
              twice as often as the half-size ones (dataset weights 1 : 2)
+  anchored-wide  (not run by default) the anchors on the images at their stored size and at 1.5x
+             it, with the geometry volume of an IGEV-family student widened to 192 px
+             (volume_max_disp=192) for the enlarged views' disparities; score its students at
+             the stored size x1.5 and half size x2 with ``eval_iters.py --infer-scale``
   oracle-mixed  (not run by default) mixed, trained on the ``train`` images' own ground truth
              instead of any pseudo-label (labels read: a bound on how far ``--steps`` steps of this
              student and recipe can fit the images' labels; ``select=last``)
@@ -58,12 +62,13 @@ def variants(root: str):
         "anchored-crop": dict(datasets=(unl(0.5),), anchor="sgbm", teacher_input="crop"),
         "anchored-mixed": dict(datasets=(unl(0.5), unl(1.0)), anchor="sgbm"),
         "anchored-mixed-stored2": dict(datasets=(unl(0.5), unl(1.0, weight=2.0)), anchor="sgbm"),
+        "anchored-wide": dict(datasets=(unl(1.0), unl(1.5)), anchor="sgbm", volume_max_disp=192),
         # a bound, labels read: every sample of the batch a labelled crop of the same images
         "oracle-mixed": dict(datasets=(), labelled=(unl(0.5), unl(1.0)), labelled_per_batch=4, select="last"),
     }
 
 
-OPT_IN = ("anchored-mixed-stored2", "oracle-mixed")  # run only when named by --only
+OPT_IN = ("anchored-mixed-stored2", "anchored-wide", "oracle-mixed")  # run only when named by --only
 
 
 def score(model, root: str) -> dict:

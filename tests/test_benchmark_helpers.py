@@ -263,3 +263,18 @@ def test_anchor_gap_edges_split_the_matched_pixels(tmp_path, init_ckpt):
             mixed = (near * t["matched, near edges"][k] + away * t["matched, away from edges"][k]) / (near + away)
             assert t["matched"][k] == pytest.approx(mixed, rel=1e-6)
     assert r["table"]["SGBM"]["matched, near edges"]["bad2"] > r["table"]["SGBM"]["matched, away from edges"]["bad2"]
+
+
+def test_real_recipe_variants_are_valid_self_training_configs():
+    """Every variant of benchmarks/real_recipe.py builds a SelfTrainConfig (a misspelt key or a
+    refused value fails here, not after the variants before it have trained); the opt-in ones
+    are variants, and the wide one self-trains at the stored size and 1.5x with a 192 px volume."""
+    from cststereo.engine.selftrain import SelfTrainConfig
+
+    rr = _load("real_recipe")
+    variants = rr.variants("scenes")
+    assert set(rr.OPT_IN) <= set(variants)
+    for name, over in variants.items():
+        SelfTrainConfig(init="selective_igev_tiny-synth", **over)
+    wide = variants["anchored-wide"]
+    assert [d.kwargs["scale"] for d in wide["datasets"]] == [1.0, 1.5] and wide["volume_max_disp"] == 192
