@@ -400,7 +400,7 @@ def test_volume_max_disp_widens_the_students_geometry_volume(tmp_path, init_ckpt
     for bad in (100, -32, True):
         with pytest.raises(Exception, match="volume_max_disp"):
             _cfg(init_ckpt, volume_max_disp=bad)
-    with pytest.raises(Exception, match="volume_max_disp is for models with a geometry volume"):
+    with pytest.raises(Exception, match="volume_max_disp in selftrain.*is for models with a volume"):
         selftrain(_cfg(init_ckpt, volume_max_disp=128), tmp_path / "raft", progress=False, tensorboard=False)
 
 

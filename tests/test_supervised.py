@@ -96,6 +96,28 @@ def test_training_fits_a_fixed_batch(tmp_path):
     assert after < 0.5 * before, (before, after)
 
 
+def test_init_with_model_kwargs_max_disp_widens_the_loaded_volume(tmp_path):
+    """A run that starts from a checkpoint (init) takes its architecture from it; model_kwargs may
+    only change a geometry volume's range (max_disp, applied with set_max_disp, so the weights are
+    the checkpoint's and the run's checkpoints record the new range). Any other key, or max_disp for
+    a model without a volume, is refused instead of silently ignored."""
+    from cststereo.engine.supervised import build_model
+
+    cfg = _cfg(model="selective_igev_tiny", init="selective_igev_tiny-synth", model_kwargs={"max_disp": 192},
+               steps=1, save_every=1, train_iters=1, augment={"crop": [64, 128]},
+               datasets=[{"name": "synthetic", "kwargs": {"preset": "source", "n": 2, "size": [64, 128]}}])
+    model = build_model(cfg, torch.device("cpu"))
+    shipped = load_checkpoint("selective_igev_tiny-synth")
+    assert model.max_disp == 192 and shipped.max_disp == 96
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), shipped.state_dict().values()))
+    path = train(cfg, tmp_path / "wide", progress=False, tensorboard=False)
+    assert load_checkpoint(path).max_disp == 192
+    with pytest.raises(ConfigError, match=r"model_kwargs \['hidden_dims'\] cannot change a model loaded from init"):
+        build_model(replace(cfg, {"model_kwargs": {"max_disp": 192, "hidden_dims": [32]}}), torch.device("cpu"))
+    with pytest.raises(ConfigError, match="is for models with a volume"):
+        build_model(_cfg(init="raft_stereo_tiny-synth", model_kwargs={"max_disp": 192}), torch.device("cpu"))
+
+
 def test_train_cli_print_config_and_unknown_key(capsys):
     from cststereo.cli import main
 

@@ -486,12 +486,7 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
 
         require_opencv("anchor=sgbm")
     torch.manual_seed(cfg.seed)
-    student = load_checkpoint(cfg.init, model=cfg.model, device=str(device))
-    if cfg.volume_max_disp:
-        if not hasattr(student, "set_max_disp"):
-            raise ConfigError(f"volume_max_disp is for models with a geometry volume (IGEV-Stereo, "
-                              f"Selective-IGEV); {cfg.init!r} is a {type(student).__name__}: leave it 0")
-        student.set_max_disp(cfg.volume_max_disp)
+    student = load_checkpoint(cfg.init, model=cfg.model, device=str(device), max_disp=cfg.volume_max_disp or None)
     n_lab = cfg.labelled_per_batch
     unl = _pool(cfg.datasets, cfg, labels=False, batch=cfg.batch_size - n_lab, salt=1)
     lab = _pool(cfg.labelled, cfg, labels=True, batch=n_lab, salt=2)

@@ -193,8 +193,12 @@ def build_transform(aug: AugmentConfig):
 def build_model(cfg: TrainConfig, device: torch.device):
     from cststereo.models import create_model, load_checkpoint
 
-    if cfg.init:
-        model = load_checkpoint(cfg.init, model=cfg.model, device=str(device))
+    if cfg.init:  # the architecture comes from the checkpoint; only the volume's range can change
+        other = sorted(set(cfg.model_kwargs) - {"max_disp"})
+        if other:
+            raise ConfigError(f"model_kwargs {other} cannot change a model loaded from init={cfg.init!r} (its "
+                              f"checkpoint fixes the architecture); only max_disp (a geometry volume's range) can")
+        model = load_checkpoint(cfg.init, model=cfg.model, device=str(device), max_disp=cfg.model_kwargs.get("max_disp"))
     else:
         model = create_model(cfg.model, **cfg.model_kwargs)
     return model.to(device)

@@ -345,7 +345,7 @@ def _build(model: Any, meta: dict[str, Any] | None, state_dict: Mapping[str, tor
 
 
 def load_checkpoint(path: str | os.PathLike, model: str | nn.Module | None = None, device: str | torch.device = "cpu",
-                    strict: bool = True) -> nn.Module:
+                    strict: bool = True, max_disp: int | None = None) -> nn.Module:
     """Load a checkpoint and return the model in eval mode on ``device``.
 
     path: a project .safetensors file, an authors' .pth / plain state dict, or a shipped name.
@@ -353,6 +353,8 @@ def load_checkpoint(path: str | os.PathLike, model: str | nn.Module | None = Non
         configuration whose keys and shapes fit), a registered name, or a model instance to fill.
         For project files a different name is an error.
     strict: require exactly the model's keys (shape mismatches are always an error).
+    max_disp: a geometry volume range (px) to run the loaded model with instead of its own
+        (``set_max_disp``; models with a volume only, IGEV-Stereo and Selective-IGEV).
     """
     path = resolve_checkpoint(path)
     meta = None
@@ -368,6 +370,12 @@ def load_checkpoint(path: str | os.PathLike, model: str | nn.Module | None = Non
     net.load_state_dict(state_dict, strict=strict)
     if meta is not None:
         net.checkpoint_meta = meta
+    if max_disp is not None:
+        if not hasattr(net, "set_max_disp"):
+            raise ConfigError(f"a geometry volume's range (max_disp={max_disp}: volume_max_disp in selftrain, "
+                              f"model_kwargs.max_disp in train) is for models with a volume (IGEV-Stereo, "
+                              f"Selective-IGEV); {os.fspath(path)!r} holds a {type(net).__name__}: leave it unset")
+        net.set_max_disp(max_disp)
     return net.to(device).eval()
 
 
