@@ -49,6 +49,20 @@ def test_replace_with_dotted_keys():
     assert cfg.inner.p == 0.25 and cfg.steps == 9 and cfg.inner.crop == (10, 20)
     with pytest.raises(ConfigError, match="unknown config key 'inner.z'"):
         replace(Outer(), {"inner.z": 1})
+    # below a free-form mapping field new entries are allowed (model_kwargs.max_disp=192)
+    cfg = replace(Outer(extra={"a": 1}), {"extra.b": 2, "extra.a": 3})
+    assert cfg.extra == {"a": 3, "b": 2} and cfg.inner == Inner()
+    with pytest.raises(ConfigError, match="unknown config key 'maybe.z'"):
+        replace(Outer(), {"maybe.z": 1})
+
+
+def test_dotted_model_kwargs_on_the_training_config():
+    from cststereo.engine.supervised import get_preset
+
+    cfg = replace(get_preset("tiny-synth-selective"), {"model_kwargs.max_disp": 192})
+    assert cfg.model_kwargs == {"max_disp": 192}
+    with pytest.raises(ConfigError, match="unknown config key 'augment.cropz'"):
+        replace(cfg, {"augment.cropz": [1, 2]})
 
 
 def test_parse_overrides_json_values():

@@ -106,17 +106,32 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return json.loads(json.dumps(out, default=str))
 
 
+def _field_type(typ: Any, name: str) -> Any:
+    """The declared type of field ``name`` of dataclass ``typ`` (Optional unwrapped; Any otherwise)."""
+    if not dataclasses.is_dataclass(typ):
+        return Any
+    hint = typing.get_type_hints(typ).get(name, Any)
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    is_union = typing.get_origin(hint) is typing.Union or str(typing.get_origin(hint)) == "<class 'types.UnionType'>"
+    return args[0] if is_union and len(args) == 1 else hint
+
+
 def replace(cfg: T, overrides: dict[str, Any]) -> T:
-    """A copy of ``cfg`` with dotted-key ``overrides`` applied (validated like from_dict)."""
+    """A copy of ``cfg`` with dotted-key ``overrides`` applied (validated like from_dict).
+
+    Keys name existing fields, except below a free-form mapping field (``dict[...]``, such as
+    ``model_kwargs``): ``model_kwargs.max_disp=192`` adds or replaces that entry."""
     data = dataclasses.asdict(cfg)
     for key, value in overrides.items():
         parts = key.split(".")
-        node = data
+        node, typ, free = data, type(cfg), False
         for p in parts[:-1]:
             if not isinstance(node.get(p), dict):
                 raise ConfigError(f"unknown config key {key!r} for {type(cfg).__name__}")
+            typ = _field_type(typ, p)
+            free = free or typ is dict or typing.get_origin(typ) is dict
             node = node[p]
-        if parts[-1] not in node:
+        if parts[-1] not in node and not free:
             allowed = ", ".join(sorted(node))
             raise ConfigError(f"unknown config key {key!r} for {type(cfg).__name__}; allowed: {allowed}")
         node[parts[-1]] = value

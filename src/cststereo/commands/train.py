@@ -40,7 +40,7 @@ def add_arguments(p) -> None:
     p.add_argument("--preset", default=None, help="named training recipe (see above)")
     p.add_argument("--config", default=None, help="JSON file with a full TrainConfig (instead of --preset)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
-                   help="override a config value, dotted for nesting (augment.crop=[96,192]); repeatable")
+                   help="override a config value, dotted for nesting (augment.crop=[96,192], model_kwargs.max_disp=192); repeatable")
     add_run_args(p)
     p.add_argument("--amp", choices=["none", "bf16"], default=None, help="bf16 autocast (default from config)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
