@@ -15,12 +15,17 @@ from cststereo.errors import ConfigError
 T = TypeVar("T")
 
 
+def _is_union(origin: Any) -> bool:
+    """Whether ``typing.get_origin`` of a type is a union (``Optional[X]``, ``X | None``)."""
+    return origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>")
+
+
 def _coerce(value: Any, typ: Any, key: str) -> Any:
     origin = typing.get_origin(typ)
     args = typing.get_args(typ)
     if typ is Any:
         return value
-    if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
+    if _is_union(origin):
         if value is None and type(None) in args:
             return None
         errors = []
@@ -112,8 +117,7 @@ def _field_type(typ: Any, name: str) -> Any:
         return Any
     hint = typing.get_type_hints(typ).get(name, Any)
     args = [a for a in typing.get_args(hint) if a is not type(None)]
-    is_union = typing.get_origin(hint) is typing.Union or str(typing.get_origin(hint)) == "<class 'types.UnionType'>"
-    return args[0] if is_union and len(args) == 1 else hint
+    return args[0] if _is_union(typing.get_origin(hint)) and len(args) == 1 else hint
 
 
 def replace(cfg: T, overrides: dict[str, Any]) -> T:
