@@ -1,6 +1,7 @@
 """The shipped pretrained model and the main job (`cststereo demo --quick`)."""
 import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -116,7 +117,6 @@ def test_demo_metrics_recompute_from_predictions_and_gt(quick_demo):
 def test_shipped_real_scenes_match_the_source_folder():
     """The half-size scenes in the package equal the 27-scene folder at scale 0.5 (and carry citations)."""
     import json as _json
-    from pathlib import Path
 
     real = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
     assert "Scharstein" in (REAL_DEMO / "SOURCES.md").read_text()
@@ -236,3 +236,34 @@ def test_evaluate_scores_given_predictions_as_it_scores_the_model():
         evaluate(None, ds, progress=False, predictions={first: ran["predictions"][first]})
     with pytest.raises(InputError, match=f"the prediction given for '{first}' is \\(48, 95\\)"):
         evaluate(None, ds, progress=False, predictions={k: v[:, :-1] for k, v in ran["predictions"].items()})
+
+
+def _ship_model_tool():
+    """tools/ship_model.py as a module."""
+    spec = importlib.util.spec_from_file_location("ship_model", Path(__file__).parents[1] / "tools" / "ship_model.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_ship_model_picks_by_validation_unless_told_which_weights_and_why(tmp_path):
+    """tools/ship_model.py: by default the run's weights with the lower recorded validation EPE;
+    --select ema|last takes that file, only with a note saying how it was chosen; a folder
+    without weights or a missing file is refused with a message naming it."""
+    from cststereo.models import save_checkpoint
+
+    pick = _ship_model_tool().pick_weights
+    model = create_model("raft_stereo_tiny")
+    save_checkpoint(tmp_path / "ema.safetensors", model, step=5, metrics={"epe": 3.0})
+    save_checkpoint(tmp_path / "last.safetensors", model, step=5, metrics={"epe": 2.0})
+    best, val = pick(tmp_path)
+    assert best == tmp_path / "last.safetensors" and val == {"ema.safetensors": 3.0, "last.safetensors": 2.0}
+    assert pick(tmp_path, "ema", "chosen on the real train split")[0] == tmp_path / "ema.safetensors"
+    with pytest.raises(ValueError, match="--select-note"):
+        pick(tmp_path, "ema")
+    (tmp_path / "last.safetensors").unlink()
+    assert pick(tmp_path)[0] == tmp_path / "ema.safetensors"
+    with pytest.raises(ValueError, match="last.safetensors does not exist"):
+        pick(tmp_path, "last", "a note")
+    with pytest.raises(ValueError, match="neither ema.safetensors nor last.safetensors"):
+        pick(tmp_path / "nothing")

@@ -4,7 +4,9 @@
     python tools/ship_model.py runs/tiny-synth
 
 Picks the EMA weights or the last weights, whichever has the lower EPE on the run's own
-validation set (synthetic SOURCE domain; no target data is used to choose), stores them as
+validation set (synthetic SOURCE domain; no target data is used to choose; ``--select ema|last``
+takes the one named instead, for a choice made elsewhere, e.g. on the real ``train`` split, said
+with ``--select-note``, never on the data it is reported on), stores them as
 float16 (half the size; loading casts back to float32), and records in the metadata the training
 config, steps, seed, git commit, the selection and, for reference only, the metrics on the
 synthetic source/target test sets and on Motorcycle at half size.
@@ -20,6 +22,29 @@ from pathlib import Path
 import torch
 
 
+def pick_weights(run: Path, select: str = "val", note: str | None = None) -> tuple[Path, dict[str, float]]:
+    """The weights to ship from a run directory and the validation EPE of each candidate.
+
+    ``val``: of ``ema.safetensors`` and ``last.safetensors``, the lower EPE recorded by the run's
+    validation; ``ema`` / ``last``: that file, which must exist, with ``note`` saying why."""
+    from cststereo.models import read_checkpoint_metadata
+
+    cands = [p for p in (run / "ema.safetensors", run / "last.safetensors") if p.exists()]
+    if not cands:
+        raise ValueError(f"{run} holds neither ema.safetensors nor last.safetensors: is it a training run?")
+    val = {p.name: read_checkpoint_metadata(p)["metrics"].get("epe", float("inf")) for p in cands}
+    if select == "val":
+        return min(cands, key=lambda p: val[p.name]), val
+    if select not in ("ema", "last"):
+        raise ValueError(f"select must be val, ema or last, not {select!r}")
+    best = run / f"{select}.safetensors"
+    if best not in cands:
+        raise ValueError(f"--select {select}: {best} does not exist")
+    if not note:
+        raise ValueError("--select ema|last needs --select-note saying how that choice was made")
+    return best, val
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", help="training run directory (with last.safetensors, ema.safetensors, log.jsonl)")
@@ -29,6 +54,10 @@ def main() -> None:
     ap.add_argument("--real", default=None,
                     help="folder with splits.json (e.g. ../shared/data/real): also record the metrics on its "
                          "train and test splits at half and stored size (reference only)")
+    ap.add_argument("--select", choices=("val", "ema", "last"), default="val",
+                    help="val (default): the lower synthetic validation EPE; ema / last: those weights")
+    ap.add_argument("--select-note", default=None,
+                    help="with --select ema|last: how that choice was made (stored in the metadata)")
     ap.add_argument("--reproduce", default=None, help="the commands that reproduce the run (stored in the metadata)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -38,9 +67,10 @@ def main() -> None:
     from cststereo.models import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 
     run = Path(args.run)
-    cands = [p for p in (run / "ema.safetensors", run / "last.safetensors") if p.exists()]
-    val = {p.name: read_checkpoint_metadata(p)["metrics"].get("epe", float("inf")) for p in cands}
-    best = min(cands, key=lambda p: val[p.name])
+    try:
+        best, val = pick_weights(run, args.select, args.select_note)
+    except ValueError as e:
+        ap.error(str(e))
     meta = read_checkpoint_metadata(best)
     model = load_checkpoint(best).half().float()  # evaluate exactly the float16 weights that ship
     sets = {
@@ -69,7 +99,8 @@ def main() -> None:
         "commit": commit, "seed": meta["extra"].get("train_config", {}).get("seed"),
         "reproduce": args.reproduce or (f"cststereo train --preset tiny-synth --out {run} --threads 2 && "
                                         f"python tools/ship_model.py {run}"),
-        "metrics_note": "reference only: synthetic source val chose the weights; target/Motorcycle GT never used",
+        "metrics_note": ("reference only: synthetic source val chose the weights; target/Motorcycle GT never used"
+                         if args.select == "val" else f"reference only; the weights were chosen by: {args.select_note}"),
     }
     out = (Path(args.out) if args.out else
            Path(__file__).resolve().parents[1] / "src" / "cststereo" / "assets" / f"{args.name}.safetensors")
