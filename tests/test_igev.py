@@ -333,33 +333,34 @@ def test_briefly_trained_tiny_models_predict_positive_disparity_and_learn(name):
 
 
 def test_a_wider_geometry_volume_reaches_disparities_beyond_the_checkpoints_range(tmp_path):
-    """set_max_disp changes no weight: the shipped tiny model (trained with 96 px) runs with 192,
-    its volume then has 48 bins, and on a pair shifted by 120 px everywhere (beyond 96) it comes
-    much closer to 120 than with its own range; the saved checkpoint records the new range and
-    reloads to the same output. A range that is not a multiple of 32 is refused."""
+    """set_max_disp changes no weight, only the geometry volume's bins (max_disp / 4): the shipped
+    tiny model with a 96 px volume cannot reach the pixels of synthetic renders whose disparity
+    exceeds 96 px (up to about 150 here), with 192 px it comes several times closer to them; a
+    checkpoint saved after the change records the range and reloads to the same output. A range
+    that is not a multiple of 32 is refused."""
+    from cststereo.data.registry import build_dataset
     from cststereo.models import save_checkpoint
 
-    torch.manual_seed(0)
-    h, w, shift = 96, 320, 120
-    tex = torch.nn.functional.interpolate(torch.rand(1, 3, h // 4, (w + shift) // 4), size=(h, w + shift),
-                                          mode="bilinear", align_corners=False) * 255
-    left, right = tex[..., shift:], tex[..., :w]  # left(x) = right(x - 120)
+    renders = [build_dataset("synthetic", preset="source_wide", n=4, size=(128, 448), seed=7)[i] for i in range(4)]
+    assert all(float((r.disp > 96).float().mean()) > 0.01 for r in renders)
     model = load_checkpoint("selective_igev_tiny-synth")
     errors, outs = {}, {}
-    for md in (96, 192):
+    for md in (192, 96):
         model.set_max_disp(md)
-        with torch.no_grad():
-            out = model(left, right, iters=4)
+        err = []
+        for r in renders:
+            with torch.no_grad():
+                out = model(r.left[None], r.right[None], iters=4)
+            err.append(float((out.disp[0] - r.disp)[r.disp > 96].abs().mean()))
         assert out.aux["disp_prob"].shape[1] == md // 4 and model.config["max_disp"] == md
-        outs[md] = out.disp
-        errors[md] = float((out.disp[..., shift:] - shift).abs().mean())  # pixels matched inside the view
-    assert errors[96] > 60 and errors[192] < errors[96] - 30, errors
-    path = save_checkpoint(tmp_path / "wide.safetensors", model)
+        outs[md], errors[md] = out.disp, sum(err) / len(err)
+    assert errors[96] > 40 and errors[192] < 0.4 * errors[96], errors
+    path = save_checkpoint(tmp_path / "narrow.safetensors", model)  # saved with the 96 px volume
     again = load_checkpoint(path)
-    assert again.max_disp == 192 and again.config["max_disp"] == 192
+    assert again.max_disp == 96 and again.config["max_disp"] == 96
     with torch.no_grad():
-        assert torch.equal(again(left, right, iters=4).disp, outs[192])
+        assert torch.equal(again(renders[-1].left[None], renders[-1].right[None], iters=4).disp, outs[96])
     for bad in (100, 0, True):
         with pytest.raises(ConfigError, match="max_disp"):
             model.set_max_disp(bad)
-    assert model.max_disp == 192  # a refused range leaves the model as it was
+    assert model.max_disp == 96  # a refused range leaves the model as it was

@@ -386,17 +386,18 @@ def test_freeze_bn_keeps_the_students_batchnorm2d_statistics(freeze):
 
 
 def test_volume_max_disp_widens_the_students_geometry_volume(tmp_path, init_ckpt):
-    """volume_max_disp=128 on the shipped tiny Selective-IGEV (96 px): the run's student, its
-    teacher and the checkpoints it saves all have a 128 px volume (32 bins); 0 keeps the
+    """volume_max_disp 32 px above the shipped tiny Selective-IGEV's range: the run's student, its
+    teacher and the checkpoints it saves all have that volume (8 more bins); 0 keeps the
     checkpoint's; other values are refused, and so is the key for a model without a volume."""
+    shipped = load_checkpoint("selective_igev_tiny-synth").max_disp
     spec = DatasetSpec("synthetic", {"preset": "target_weak", "n": 2, "size": [64, 128], "seed": 5})
-    cfg = replace(_cfg("selective_igev_tiny-synth", volume_max_disp=128, steps=1, save_every=1, ema_every=1),
+    cfg = replace(_cfg("selective_igev_tiny-synth", volume_max_disp=shipped + 32, steps=1, save_every=1, ema_every=1),
                   {"datasets": (spec,), "crop": (64, 128), "select": "last"})
     paths = selftrain(cfg, tmp_path / "wide", progress=False, tensorboard=False)
     for key in ("student", "teacher", "best_student"):
         m = load_checkpoint(paths[key])
-        assert m.max_disp == 128 and m.config["max_disp"] == 128, key
-    assert load_checkpoint("selective_igev_tiny-synth").max_disp == 96  # the start checkpoint is untouched
+        assert m.max_disp == shipped + 32 and m.config["max_disp"] == shipped + 32, key
+    assert load_checkpoint("selective_igev_tiny-synth").max_disp == shipped  # the start checkpoint is untouched
     for bad in (100, -32, True):
         with pytest.raises(Exception, match="volume_max_disp"):
             _cfg(init_ckpt, volume_max_disp=bad)

@@ -103,17 +103,18 @@ def test_init_with_model_kwargs_max_disp_widens_the_loaded_volume(tmp_path):
     a model without a volume, is refused instead of silently ignored."""
     from cststereo.engine.supervised import build_model
 
-    cfg = _cfg(model="selective_igev_tiny", init="selective_igev_tiny-synth", model_kwargs={"max_disp": 192},
+    shipped = load_checkpoint("selective_igev_tiny-synth")
+    wide = shipped.max_disp + 32
+    cfg = _cfg(model="selective_igev_tiny", init="selective_igev_tiny-synth", model_kwargs={"max_disp": wide},
                steps=1, save_every=1, train_iters=1, augment={"crop": [64, 128]},
                datasets=[{"name": "synthetic", "kwargs": {"preset": "source", "n": 2, "size": [64, 128]}}])
     model = build_model(cfg, torch.device("cpu"))
-    shipped = load_checkpoint("selective_igev_tiny-synth")
-    assert model.max_disp == 192 and shipped.max_disp == 96
+    assert model.max_disp == wide
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), shipped.state_dict().values()))
     path = train(cfg, tmp_path / "wide", progress=False, tensorboard=False)
-    assert load_checkpoint(path).max_disp == 192
+    assert load_checkpoint(path).max_disp == wide
     with pytest.raises(ConfigError, match=r"model_kwargs \['hidden_dims'\] cannot change a model loaded from init"):
-        build_model(replace(cfg, {"model_kwargs": {"max_disp": 192, "hidden_dims": [32]}}), torch.device("cpu"))
+        build_model(replace(cfg, {"model_kwargs": {"max_disp": wide, "hidden_dims": [32]}}), torch.device("cpu"))
     with pytest.raises(ConfigError, match="is for models with a volume"):
         build_model(_cfg(init="raft_stereo_tiny-synth", model_kwargs={"max_disp": 192}), torch.device("cpu"))
 
