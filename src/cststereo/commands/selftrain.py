@@ -25,8 +25,9 @@ Every ablation of the paper is a config value (use --set):
   selection also counts disagreement with them unless select_anchors=false; needs
   opencv-python-headless)
   volume_max_disp=N (IGEV-family students: the geometry volume's range in px, a multiple of 32;
-  0 keeps the checkpoint's, 96 for the tiny models; give 192 to self-train on views enlarged
-  past that, e.g. --scale 1 1.5, docs/anchors.md)
+  0 keeps the checkpoint's: 192 for the shipped selective_igev_tiny-synth, 96 for a tiny model
+  trained by its preset; give 192 to those to self-train on views enlarged past that, e.g.
+  --scale 1 1.5, docs/anchors.md)
 
 The run ends by naming the checkpoint to use next and why. An --out that already holds a run
 is refused unless --resume (continue it; alone it reads the saved config, --set steps=N
@@ -38,6 +39,10 @@ Presets (--preset NAME; any key still takes --set):
                SGBM anchors (needs opencv-python-headless), lr 3e-4 without strong augmentation,
                BatchNorm2d frozen, K=20, 200 steps; give the images with --unlabelled (best at
                their size and half: --scale 0.5 1)
+  real-wide    the same anchors, lr and frozen BatchNorm2d on the images at their size and 1.5x it
+               (--scale 1 1.5) with 128x256 crops, a frozen teacher, 200 steps; then predict at
+               --scale 1.5 (stored-size views) or 2 (half-size views) while the disparities at that
+               scale stay under the model's 192 px volume (docs/anchors.md)
   tiny-target  CST on the synthetic weak-texture target from raft_stereo_tiny-synth (CPU minutes)
   paper        the paper's recipe at full scale (RAFT-Stereo, a GPU job; give --init)
 
@@ -46,6 +51,8 @@ Examples:
       --out runs/cst --set steps=500 --threads 2
   cststereo selftrain --preset real --unlabelled folder --root my_pairs --scale 0.5 1 \\
       --out runs/cst_real --threads 2
+  cststereo selftrain --preset real-wide --unlabelled folder --root my_pairs --scale 1 1.5 \\
+      --out runs/cst_wide --threads 2
   cststereo selftrain --preset tiny-target --out runs/cst_synth --set filters.mode=hard
   cststereo selftrain --init raftstereo-sceneflow.pth --set model=raft_stereo \\
       --unlabelled holopix50k --root Holopix50k --set crop=[320,720] --out runs/holo

@@ -118,7 +118,7 @@ class SelfTrainConfig(OptimConfig):
     mask_out_of_view: bool = False
     # IGEV-family students (IGEV-Stereo, Selective-IGEV): the geometry volume's range in px (a
     # multiple of 32) for student and teacher from the start; 0 keeps the checkpoint's. No weight
-    # depends on it, so a wider range than the checkpoint's (e.g. 192 for the tiny models' 96)
+    # depends on it, so a wider range than the checkpoint's (e.g. 192 for a tiny preset's 96)
     # lets them learn disparities beyond it, as self-training on enlarged views needs
     # (docs/anchors.md "A wider geometry volume")
     volume_max_disp: int = 0
@@ -684,6 +684,16 @@ PRESETS: dict[str, SelfTrainConfig] = {
     "real": SelfTrainConfig(
         init="selective_igev_tiny-synth", anchor="sgbm", lr=3e-4, strong_augment=False, freeze_bn=True,
         batch_size=4, crop=(96, 192), steps=200, ema_every=20, ema_decay=0.99, select_every=25, save_every=25,
+    ),
+    # The same anchors, learning rate and frozen BatchNorm2d with the shipped model's 192 px volume
+    # used for enlarged views (docs/anchors.md "The wide recipe for 200 steps", chosen on the real
+    # `train` split): the images at their own size and 1.5x it (--scale 1 1.5), 128x256 crops, the
+    # teacher frozen (its labels and the anchors computed once per image), 200 steps; predict the
+    # images at 1.5x their size (predict/evaluate --scale 1.5) while their disparities x 1.5 stay
+    # inside the volume.
+    "real-wide": SelfTrainConfig(
+        init="selective_igev_tiny-synth", anchor="sgbm", lr=3e-4, strong_augment=False, freeze_bn=True,
+        batch_size=4, crop=(128, 256), steps=200, ema_every="never", select_every=50, save_every=50,
     ),
     # The paper's recipe at full scale (a GPU job): K=100, lambda=0.99, lr 1e-4.
     "paper": SelfTrainConfig(init="", model="raft_stereo", batch_size=8, crop=(320, 720), steps=50_000,
