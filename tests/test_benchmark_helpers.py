@@ -1,23 +1,16 @@
 """Helpers of the benchmark scripts whose numbers the docs report (loaded from benchmarks/)."""
 import argparse
-import importlib.util
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
-BENCH = Path(__file__).parents[1] / "benchmarks"
+from _scripts import load_script
 
 
 def _load(name: str):
-    if str(BENCH) not in sys.path:  # the scripts import their sibling _common
-        sys.path.insert(0, str(BENCH))
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"benchmarks/{name}.py")
 
 
 def _scene_folder(root: Path, scenes: list[str], splits: dict) -> Path:

@@ -240,13 +240,9 @@ def test_select_modes(init_ckpt, tmp_path):
 
 def _stopping_replay():
     """benchmarks/stopping_replay.py as a module (it replays the engine's selection rules)."""
-    import importlib.util
+    from _scripts import load_script
 
-    spec = importlib.util.spec_from_file_location(
-        "stopping_replay", Path(__file__).parents[1] / "benchmarks" / "stopping_replay.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/stopping_replay.py")
 
 
 def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better_score(

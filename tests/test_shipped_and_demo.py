@@ -238,21 +238,15 @@ def test_evaluate_scores_given_predictions_as_it_scores_the_model():
         evaluate(None, ds, progress=False, predictions={k: v[:, :-1] for k, v in ran["predictions"].items()})
 
 
-def _ship_model_tool():
-    """tools/ship_model.py as a module."""
-    spec = importlib.util.spec_from_file_location("ship_model", Path(__file__).parents[1] / "tools" / "ship_model.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_ship_model_picks_by_validation_unless_told_which_weights_and_why(tmp_path):
     """tools/ship_model.py: by default the run's weights with the lower recorded validation EPE;
     --select ema|last takes that file, only with a note saying how it was chosen; a folder
     without weights or a missing file is refused with a message naming it."""
+    from _scripts import load_script
+
     from cststereo.models import save_checkpoint
 
-    pick = _ship_model_tool().pick_weights
+    pick = load_script("tools/ship_model.py").pick_weights
     model = create_model("raft_stereo_tiny")
     save_checkpoint(tmp_path / "ema.safetensors", model, step=5, metrics={"epe": 3.0})
     save_checkpoint(tmp_path / "last.safetensors", model, step=5, metrics={"epe": 2.0})
