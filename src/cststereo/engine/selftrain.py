@@ -668,6 +668,16 @@ class _Selector:
             self.info_path.write_text(json.dumps(self.best))
 
 
+# The recipe measured on real scenes (docs/anchors.md; the datasets come from --unlabelled,
+# best at the images' own size and half of it: --scale 0.5 1): the shipped Selective-IGEV
+# tiny, OpenCV SGBM's checked disparities as anchors, lr 3e-4 without strong augmentation of
+# the student's input, its BatchNorm2d frozen (all three chosen on the real `train` split),
+# K=20, 200 steps, the label-free selection every 25 steps.
+_REAL = SelfTrainConfig(
+    init="selective_igev_tiny-synth", anchor="sgbm", lr=3e-4, strong_augment=False, freeze_bn=True,
+    batch_size=4, crop=(96, 192), steps=200, ema_every=20, ema_decay=0.99, select_every=25, save_every=25,
+)
+
 PRESETS: dict[str, SelfTrainConfig] = {
     # CST on the synthetic weak-texture target domain from the shipped tiny model (CPU).
     "tiny-target": SelfTrainConfig(
@@ -676,25 +686,14 @@ PRESETS: dict[str, SelfTrainConfig] = {
         val_dataset=DatasetSpec("synthetic", {"preset": "target_weak", "n": 16, "size": [128, 256], "seed": 900}),
         val_every=100, batch_size=4, crop=(96, 192), steps=300, ema_every=10, save_every=100,
     ),
-    # The recipe measured on real scenes (docs/anchors.md; the datasets come from --unlabelled,
-    # best at the images' own size and half of it: --scale 0.5 1): the shipped Selective-IGEV
-    # tiny, OpenCV SGBM's checked disparities as anchors, lr 3e-4 without strong augmentation of
-    # the student's input, its BatchNorm2d frozen (all three chosen on the real `train` split),
-    # K=20, 200 steps, the label-free selection every 25 steps.
-    "real": SelfTrainConfig(
-        init="selective_igev_tiny-synth", anchor="sgbm", lr=3e-4, strong_augment=False, freeze_bn=True,
-        batch_size=4, crop=(96, 192), steps=200, ema_every=20, ema_decay=0.99, select_every=25, save_every=25,
-    ),
+    "real": _REAL,
     # The same anchors, learning rate and frozen BatchNorm2d with the shipped model's 192 px volume
     # used for enlarged views (docs/anchors.md "The wide recipe for 200 steps", chosen on the real
     # `train` split): the images at their own size and 1.5x it (--scale 1 1.5), 128x256 crops, the
     # teacher frozen (its labels and the anchors computed once per image), 200 steps; predict the
     # images at 1.5x their size (predict/evaluate --scale 1.5) while their disparities x 1.5 stay
     # inside the volume.
-    "real-wide": SelfTrainConfig(
-        init="selective_igev_tiny-synth", anchor="sgbm", lr=3e-4, strong_augment=False, freeze_bn=True,
-        batch_size=4, crop=(128, 256), steps=200, ema_every="never", select_every=50, save_every=50,
-    ),
+    "real-wide": replace(_REAL, {"crop": (128, 256), "ema_every": "never", "select_every": 50, "save_every": 50}),
     # The paper's recipe at full scale (a GPU job): K=100, lambda=0.99, lr 1e-4.
     "paper": SelfTrainConfig(init="", model="raft_stereo", batch_size=8, crop=(320, 720), steps=50_000,
                              ema_every=100, ema_decay=0.99, lr=1e-4, save_every=5000),
