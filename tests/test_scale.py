@@ -227,7 +227,7 @@ def test_real_wide_preset_is_the_measured_wide_recipe(tmp_path, capsys):
     assert main(["selftrain", "--preset", "real-wide", "--unlabelled", "folder", "--root", "pairs", "--scale", "1", "1.5",
                  "--out", str(tmp_path / "r"), "--print-config"]) == 0
     cfg = json.loads(capsys.readouterr().out)
-    real = json.loads(json.dumps(to_dict(get_preset("real"))))
+    real = to_dict(get_preset("real"))  # JSON types, like the printed config
     for key in ("init", "anchor", "lr", "strong_augment", "freeze_bn", "batch_size"):
         assert cfg[key] == real[key], key
     assert (cfg["crop"], cfg["ema_every"], cfg["steps"], cfg["select_every"]) == ([128, 256], "never", 200, 50)
