@@ -23,7 +23,7 @@ Rows (each self-training row: ``--seeds`` seeds, mean and spread):
 The student of each run is the one chosen by the label-free criterion
 (``select=unsupervised``, computed on the run's own unlabelled images); the last student is
 reported too. Every run also logs the half-size EPE of the ``test`` split at each selection check
-(labels read for this report only, never for training or choice), from which Spearman's rho
+(``--curve-size``/``--curve-infer-scale``: another size, e.g. the one the recipe predicts at; labels read for this report only, never for training or choice), from which Spearman's rho
 between the label-free score and the true EPE across checkpoints is computed per seed.
 
 Metrics: mean over scenes of per-scene EPE (px) and bad-2 (%), all GT pixels, at the stored size
@@ -52,6 +52,13 @@ import torch
 from _common import git_commit, selftrain_overrides
 
 SIZES = (("stored", 1.0, 1.0), ("half", 0.5, 1.0))  # (column, dataset scale, inference scale)
+CURVE_SCALES = {"half": 0.5, "stored": 1.0}  # --curve-size: the dataset scale of the rho curve
+
+
+def curve_label(result: dict) -> str:
+    """The size the rho curve's EPE is of, as the report names it ('half', 'stored x1.5')."""
+    size, infer = result.get("curve_size", "half"), result.get("curve_infer_scale", 1.0)
+    return size + (f" x{infer:g}" if infer != 1 else "")
 
 
 def sizes(half_infer: float = 1.0, stored_infer: float = 1.0) -> tuple[tuple[str, float, float], ...]:
@@ -137,7 +144,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
 
     unls = tuple(DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": s})
                  for s in args.train_scale)  # several scales: one dataset each, equal weight
-    val = DatasetSpec("folder", {"root": args.root, "split": "test", "scale": 0.5})
+    val = DatasetSpec("folder", {"root": args.root, "split": "test", "scale": CURVE_SCALES[args.curve_size]})
     labelled, n_lab, datasets, select = (), args.source_per_batch, unls, "unsupervised"
     if args.source_per_batch:
         labelled = (DatasetSpec("synthetic", {"preset": args.source_preset, "n": 100_000,
@@ -148,7 +155,8 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     cfg = SelfTrainConfig(
         init=init, datasets=datasets, labelled=labelled, labelled_per_batch=n_lab,
         val_dataset=val, val_every=args.check_every, select=select, select_images=args.select_images,
-        select_every=args.check_every, batch_size=args.batch_size, crop=tuple(args.crop), steps=args.steps,
+        val_scale=args.curve_infer_scale, select_every=args.check_every, batch_size=args.batch_size,
+        crop=tuple(args.crop), steps=args.steps,
         lr=args.lr, ema_every=args.ema_every, ema_decay=args.ema_decay, seed=seed,
         save_every=args.check_every, log_every=10)
     overrides = {**overrides, **args.overrides}  # --set applies to every run, after the row's own
@@ -228,7 +236,7 @@ def write_report(path: Path, result: dict) -> None:
                 vals = row["values"].get(s, {}).get(key, [])
                 cells.append(fmt(_mean_spread(vals)) if vals else "n/a")
         lines.append(f"| {row['name']} | " + " | ".join(cells) + " |")
-    lines += ["", "Spearman's rho between the label-free selection score and the true half-size EPE "
+    lines += ["", f"Spearman's rho between the label-free selection score and the true EPE ({curve_label(result)}) "
               "of the `test` split across the checkpoints of each run (one value per seed; "
               "positive = the score ranks checkpoints like the EPE does):", ""]
     for row in rows:
@@ -301,6 +309,11 @@ def main() -> None:
                     help="also score the stored-size views predicted at S times their size, a column "
                          "'stored xS' (a student self-trained at that size, e.g. --train-scale 1 1.5 with "
                          "--set volume_max_disp=192 for the tiny IGEV models); choose S on train")
+    ap.add_argument("--curve-size", choices=sorted(CURVE_SCALES), default="half",
+                    help="the size of the test views whose EPE is logged at every check for rho")
+    ap.add_argument("--curve-infer-scale", type=float, default=1.0, metavar="S",
+                    help="predict those views at S times their size for the rho curve (the scale the "
+                         "recipe's students are used at, e.g. --curve-size stored --curve-infer-scale 1.5)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="runs/real_adaptation", help="directory for the runs")
     ap.add_argument("--resume", action="store_true",
@@ -313,7 +326,8 @@ def main() -> None:
     unknown = [r.strip() for r in args.rows.split(",") if r.strip() and r.strip() not in ROWS]
     if unknown:
         ap.error(f"unknown row(s) {', '.join(unknown)}; choose from {', '.join(ROWS)}")
-    for flag, value in (("--half-infer-scale", args.half_infer_scale), ("--stored-infer-scale", args.stored_infer_scale)):
+    for flag, value in (("--half-infer-scale", args.half_infer_scale), ("--stored-infer-scale", args.stored_infer_scale),
+                        ("--curve-infer-scale", args.curve_infer_scale)):
         if not value > 0:
             ap.error(f"{flag} must be > 0, got {value}")
     args.overrides = selftrain_overrides(ap, args.set)
@@ -386,7 +400,8 @@ def main() -> None:
         "ema_decay": args.ema_decay, "lr": args.lr, "check_every": args.check_every, "seeds": args.seeds,
         "source_per_batch": args.source_per_batch, "source_preset": args.source_preset, "notes": notes,
         "overrides": args.overrides, "confidence": confidence, "half_infer_scale": args.half_infer_scale,
-        "stored_infer_scale": args.stored_infer_scale,
+        "stored_infer_scale": args.stored_infer_scale, "curve_size": args.curve_size,
+        "curve_infer_scale": args.curve_infer_scale,
     }
     Path(args.json).write_text(json.dumps(result, indent=1, default=float))
     write_report(Path(args.out), result)

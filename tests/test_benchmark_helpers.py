@@ -116,6 +116,9 @@ def test_real_adaptation_reports_a_half_size_column_predicted_at_another_scale(t
     text = (tmp_path / "r2.md").read_text()
     assert "| half x2 bad-2 % | stored x1.5 EPE px | stored x1.5 bad-2 % |" in text
     assert "| pretrained | 3.00 | 30.00 | 1.50 | 20.00 | 1.25 | 17.50 | 2.50 | 25.00 |" in text
+    assert "the true EPE (half) of the `test` split" in text  # the rho curve's size, default half x1
+    ra.write_report(tmp_path / "r3.md", {**result, "curve_size": "stored", "curve_infer_scale": 1.5})
+    assert "the true EPE (stored x1.5) of the `test` split" in (tmp_path / "r3.md").read_text()
 
 
 def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_ckpt):

@@ -238,6 +238,47 @@ def test_select_modes(init_ckpt, tmp_path):
     assert best["step"] == min(val, key=val.get)
 
 
+
+@pytest.mark.parametrize("ema_every", [1, "never"])
+def test_validation_at_an_inference_scale_and_a_frozen_teacher_scored_once(init_ckpt, tmp_path, ema_every):
+    """val_scale=1.5: the logged validation EPE is that of the saved student predicted at 1.5x its
+    views' size (computed here with predict + disparity_metrics); a frozen teacher's validation is
+    the start model's at every check, an EMA teacher's moves."""
+    from cststereo.engine.evaluate import predict
+    from cststereo.metrics import disparity_metrics
+
+    syn = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [48, 80], "seed": 5})
+    base = dict(init=init_ckpt, datasets=(syn,), batch_size=1, crop=(32, 64), steps=2, train_iters=2,
+                filters=FilterConfig(iters=3), ema_every=ema_every, save_every=1, log_every=1,
+                val_dataset=syn, val_every=1, val_iters=3, strong_augment=False, lr=1e-3)
+    with pytest.raises(ConfigError, match="val_scale"):
+        SelfTrainConfig(**base, val_scale=0)
+    paths = selftrain(SelfTrainConfig(**base, val_scale=1.5), tmp_path / "r", progress=False, tensorboard=False)
+    log = [json.loads(x) for x in open(tmp_path / "r" / "log.jsonl")]
+    checks = [r for r in log if "val_student_epe" in r]
+    assert [r["step"] for r in checks] == [0, 1, 2]
+
+    def epe_at(model, scale):
+        ds, errs = syn.build(), []
+        for i in range(len(ds)):
+            s = ds[i]
+            with torch.no_grad():
+                d = predict(model, s.left[None].float(), s.right[None].float(), iters=3, scale=scale).disp
+            errs.append(disparity_metrics(d[0, 0].numpy(), s.disp[0].numpy(), s.valid[0].numpy())["epe"])
+        return float(np.mean(errs))
+
+    student = load_checkpoint(paths["student"])
+    assert checks[-1]["val_student_epe"] == pytest.approx(epe_at(student, 1.5), rel=1e-5)
+    assert abs(epe_at(student, 1.5) - epe_at(student, 1.0)) > 1e-3  # the scale matters here
+    start = epe_at(load_checkpoint(init_ckpt), 1.5)
+    assert checks[0]["val_teacher_epe"] == pytest.approx(start, rel=1e-5)
+    teacher = [r["val_teacher_epe"] for r in checks]
+    if ema_every == "never":
+        assert teacher == [teacher[0]] * 3
+    else:
+        assert teacher[2] != teacher[1] and teacher[2] == pytest.approx(
+            epe_at(load_checkpoint(paths["teacher"]), 1.5), rel=1e-5)
+
 def _stopping_replay():
     """benchmarks/stopping_replay.py as a module (it replays the engine's selection rules)."""
     from _scripts import load_script

@@ -28,6 +28,8 @@ Every ablation of the paper is a config value (use --set):
   0 keeps the checkpoint's: 192 for the shipped selective_igev_tiny-synth, 96 for a tiny model
   trained by its preset; give 192 to those to self-train on views enlarged past that, e.g.
   --scale 1 1.5, docs/anchors.md)
+  val_scale=S (a labelled val_dataset's views predicted at S times their size, scored at theirs,
+  as evaluate --scale S: validate at the size the student will be used at)
 
 The run ends by naming the checkpoint to use next and why. An --out that already holds a run
 is refused unless --resume (continue it; alone it reads the saved config, --set steps=N

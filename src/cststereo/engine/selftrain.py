@@ -52,6 +52,9 @@ class SelfTrainConfig(OptimConfig):
     val_dataset: DatasetSpec | None = None
     val_every: int = 0
     val_iters: int | None = None
+    # the network runs on val_dataset's views resized by this factor, scored at the dataset's size
+    # (``cststereo evaluate --scale``): validate at the size the student will be used at
+    val_scale: float = 1.0
     # which student the run recommends (best_student.safetensors): "unsupervised" (lowest label-free
     # score on select_images of the unlabelled images, selftrain/selection.py), "val" (lowest EPE on
     # val_dataset) or "last"; checked every select_every steps (0: val_every, else save_every)
@@ -139,6 +142,9 @@ class SelfTrainConfig(OptimConfig):
                               "select=unsupervised (label-free) or select=last")
         if self.select == "unsupervised" and self.select_images < 1:
             raise ConfigError(f"select_images must be >= 1, got {self.select_images}")
+        if not (isinstance(self.val_scale, (int, float)) and not isinstance(self.val_scale, bool)
+                and math.isfinite(self.val_scale) and self.val_scale > 0):
+            raise ConfigError(f"val_scale is an inference scale, a number > 0; got {self.val_scale!r}")
         if self.select_every < 0:
             raise ConfigError(f"select_every must be >= 0, got {self.select_every}")
         if self.select_tolerance is not None and not 0 <= self.select_tolerance < 1:
@@ -510,6 +516,7 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     val_ds = cfg.val_dataset.build() if cfg.val_dataset is not None and dist.is_main else None
     paths = {"student": out / "student.safetensors", "teacher": out / "teacher.safetensors"}
     meta = {"selftrain_config": to_dict(cfg)}
+    teacher_val: dict[str, Any] = {}  # the teacher's validation metrics and the version they are of
 
     def checkpoint(tr, step):
         dist.check_replicas({"student": tr.module, "EMA teacher": teacher.module})
@@ -517,9 +524,14 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
             metrics: dict[str, Any] = {}
             due_val = val_ds is not None and cfg.val_every and (step % cfg.val_every == 0 or step == tr.total_steps)
             if due_val:
-                for who, m in (("student", tr.module), ("teacher", teacher.module)):
-                    for k, v in validate(m, val_ds, iters=cfg.val_iters, device=device).items():
-                        metrics[f"val_{who}_{k}"] = v
+                for k, v in validate(tr.module, val_ds, iters=cfg.val_iters, device=device,
+                                     scale=cfg.val_scale).items():
+                    metrics[f"val_student_{k}"] = v
+                if teacher_val.get("version") != teacher.version:  # a frozen teacher: scored once
+                    teacher_val.clear()
+                    teacher_val.update(version=teacher.version, metrics=validate(
+                        teacher.module, val_ds, iters=cfg.val_iters, device=device, scale=cfg.val_scale))
+                metrics.update({f"val_teacher_{k}": v for k, v in teacher_val["metrics"].items()})
             due_sel = step % cfg.select_interval == 0 or step == tr.total_steps
             if due_sel:
                 metrics.update(selector.score(tr.module, metrics))
@@ -550,7 +562,7 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
         if dist.is_main:
             start: dict[str, Any] = {}
             if val_ds is not None and cfg.val_every:
-                m = validate(student, val_ds, iters=cfg.val_iters, device=device)
+                m = validate(student, val_ds, iters=cfg.val_iters, device=device, scale=cfg.val_scale)
                 start.update({f"val_student_{k}": v for k, v in m.items()})
                 start.update({f"val_teacher_{k}": v for k, v in m.items()})
             start.update(selector.score(student, start))

@@ -322,9 +322,11 @@ def _train(cfg, out, dist, device, resume, progress, tensorboard, stop_after) ->
     return out / "last.safetensors"
 
 
-def validate(model, dataset, *, iters: int | None = None, device: torch.device | str = "cpu") -> dict:
-    """EPE/bad-x of ``model`` on a labelled dataset (the same code path as ``cststereo evaluate``)."""
+def validate(model, dataset, *, iters: int | None = None, device: torch.device | str = "cpu",
+             scale: float = 1.0) -> dict:
+    """EPE/bad-x of ``model`` on a labelled dataset (the same code path as ``cststereo evaluate``;
+    ``scale``: the network runs on the views resized by it, scored at the dataset's size)."""
     from cststereo.engine.evaluate import evaluate
 
-    result = evaluate(model, dataset, iters=iters, device=device, progress=False)
+    result = evaluate(model, dataset, iters=iters, device=device, progress=False, scale=scale)
     return {k: v for k, v in result["aggregate"].items() if isinstance(v, (int, float))}
