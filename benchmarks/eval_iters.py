@@ -9,6 +9,11 @@ EPE px and bad-2 % over all GT pixels, like the real-adaptation benchmark's tabl
 seconds per image; ``--sgbm`` adds OpenCV SGBM (given each scene's range) at each inference
 scale. Choose a setting on the ``train`` split only.
 
+Test-time ensembles (each scored as its own row, the plain rows kept): ``--vflip`` averages each
+prediction with that of the pair flipped upside down (rows and disparities flipped back; a
+rectified pair flipped vertically is still rectified, so the flipped pair's disparity is the
+flipped disparity), ``--mean-scales`` averages the predictions of all ``--infer-scale`` values.
+
     python benchmarks/eval_iters.py --root ../shared/data/real --split train \\
         --model student=runs/x/best_student.safetensors --iters 8 12 16 24 --threads 2
     python benchmarks/eval_iters.py --root ../shared/data/real --split train --scale 0.5 \\
@@ -22,9 +27,28 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from _common import add_scene_arguments, git_commit, parse_models
+
+
+class VFlipped:
+    """A dataset's samples flipped upside down (views and labels): still a rectified pair."""
+
+    def __init__(self, data):
+        self.data = data
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def __getitem__(self, i):
+        from dataclasses import replace
+
+        s = self.data[i]
+        flip = {k: getattr(s, k).flip(-2) for k in ("left", "right", "disp", "valid", "nocc")
+                if getattr(s, k) is not None}
+        return replace(s, **flip)
 
 
 def main(argv=None) -> int:
@@ -37,6 +61,10 @@ def main(argv=None) -> int:
                    help="inference scales: the network (and --sgbm) runs on the views resized by S, "
                         "scored at the dataset scale (cststereo evaluate --scale S)")
     p.add_argument("--sgbm", action="store_true", help="also OpenCV SGBM at each inference scale")
+    p.add_argument("--vflip", action="store_true",
+                   help="also score the mean of each prediction and that of the vertically flipped pair")
+    p.add_argument("--mean-scales", action="store_true",
+                   help="also score the mean of the predictions at all --infer-scale values")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default="", help="write the results here as JSON")
     args = p.parse_args(argv)
@@ -44,6 +72,8 @@ def main(argv=None) -> int:
         p.error("--iters must be >= 1")
     if any(not s > 0 for s in args.scale + args.infer_scale):
         p.error("--scale and --infer-scale must be > 0")
+    if args.mean_scales and len(args.infer_scale) < 2:
+        p.error("--mean-scales needs at least two --infer-scale values")
     models = parse_models(p, args.model, reserved=("SGBM",))
     torch.set_num_threads(args.threads)
 
@@ -58,11 +88,19 @@ def main(argv=None) -> int:
 
     def report(row: dict) -> None:
         rows.append(row)
-        print(f"{row['model']:12s} scale {row['scale']:<4g} inference x{row['infer_scale']:<4g} "
+        tta = f" {row['tta']}" if row.get("tta") else ""
+        print(f"{row['model']:12s} scale {row['scale']:<4g} inference x{row['infer_scale']}{tta:<6s} "
               f"iters {row['iters'] or '-':>3}  EPE {row['epe']:.3f}  bad-2 {row['bad2']:.2f}"
-              f"  ({row['seconds_per_image']:.2f} s/image)", flush=True)
+              + (f"  ({row['seconds_per_image']:.2f} s/image)" if row["seconds_per_image"] is not None else ""),
+              flush=True)
 
     loaded = {label: load_checkpoint(ckpt) for label, ckpt in models.items()}  # once, for every setting
+    kept: dict[tuple, list] = {}  # --mean-scales: each inference scale's predictions of a model
+
+    def score(data, preds, label, scale, infer, n, tta) -> dict:
+        t = evaluate(None, data, benchmark=None, progress=False, predictions=preds)["tables"]["all"]
+        return {"model": label, "scale": scale, "infer_scale": infer, "iters": n, "tta": tta,
+                "epe": t["epe"], "bad2": t["bad2"], "seconds_per_image": None}
     for scale in args.scale:
         data = build_dataset("folder", root=args.root, split=args.split, scale=scale)
         for infer in args.infer_scale:
@@ -74,11 +112,23 @@ def main(argv=None) -> int:
             for label, model in loaded.items():
                 for n in args.iters:
                     t0 = time.perf_counter()
-                    res = evaluate(model, data, iters=n, benchmark=None, progress=False, scale=infer)
+                    res = evaluate(model, data, iters=n, benchmark=None, progress=False, scale=infer,
+                                   keep_predictions=args.vflip or args.mean_scales)
                     t = res["tables"]["all"]
                     report({"model": label, "scale": scale, "infer_scale": infer, "iters": n, "epe": t["epe"],
                             "bad2": t["bad2"], "seconds_per_image": res.get("seconds_per_image"),
                             "wall": time.perf_counter() - t0})
+                    if args.mean_scales:
+                        kept.setdefault((label, n), []).append(res["predictions"])
+                    if args.vflip:
+                        flipped = evaluate(model, VFlipped(data), iters=n, benchmark=None, progress=False,
+                                           scale=infer, keep_predictions=True)["predictions"]
+                        mean = {k: 0.5 * (v + flipped[k][::-1]) for k, v in res["predictions"].items()}
+                        report(score(data, mean, label, scale, infer, n, "vflip"))
+        for (label, n), preds in kept.items():
+            mean = {k: np.mean([p[k] for p in preds], axis=0) for k in preds[0]}
+            report(score(data, mean, label, scale, "+".join(f"{s:g}" for s in args.infer_scale), n, "mean"))
+        kept.clear()
     if args.json:
         Path(args.json).write_text(json.dumps({"commit": git_commit(), "command": " ".join(sys.argv),
                                                "split": args.split, "rows": rows}, indent=1))

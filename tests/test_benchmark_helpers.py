@@ -94,6 +94,47 @@ def test_eval_iters_scores_each_inference_scale_like_evaluate(tmp_path, init_ckp
     assert rows[1.0]["epe"] != pytest.approx(rows[2.0]["epe"], rel=1e-3)  # the scale reached the model
 
 
+def test_eval_iters_test_time_ensembles_are_the_mean_of_their_predictions(tmp_path, init_ckpt):
+    """--vflip scores the mean of the prediction and the upside-down pair's (flipped back);
+    --mean-scales the mean over the inference scales: both against predict + disparity_metrics."""
+    import json
+
+    import numpy as np
+
+    from cststereo.data.registry import build_dataset
+    from cststereo.engine import demo
+    from cststereo.engine.evaluate import predict
+    from cststereo.metrics import disparity_metrics
+    from cststereo.models import load_checkpoint
+
+    scenes = sorted(f.stem for f in (demo.REAL_DEMO / "test" / "left").iterdir())[:2]
+    _scene_folder(tmp_path, scenes, {"train": scenes})
+    out = tmp_path / "r.json"
+    argv = ["--root", str(tmp_path), "--model", f"m={init_ckpt}", "--iters", "2", "--scale", "0.5",
+            "--infer-scale", "1", "1.5", "--vflip", "--mean-scales", "--threads", "1", "--json", str(out)]
+    assert _load("eval_iters").main(argv) == 0
+    rows = {(r["infer_scale"], r.get("tta")): r for r in json.loads(out.read_text())["rows"]}
+    assert sorted(rows, key=str) == sorted([(1.0, None), (1.5, None), (1.0, "vflip"), (1.5, "vflip"),
+                                            ("1+1.5", "mean")], key=str)
+    ds = build_dataset("folder", root=str(tmp_path), split="train", scale=0.5)
+    model = load_checkpoint(init_ckpt)
+    want: dict = {}
+    for i in range(len(ds)):
+        s = ds[i]
+        L, R = s.left[None].float(), s.right[None].float()
+        with torch.no_grad():
+            p = {f: predict(model, L, R, iters=2, scale=f).disp[0, 0].numpy() for f in (1.0, 1.5)}
+            v = {f: predict(model, L.flip(-2), R.flip(-2), iters=2, scale=f).disp[0, 0].numpy()[::-1] for f in p}
+        gt, valid = s.disp[0].numpy(), s.valid[0].numpy()
+        for key, pred in (((1.0, "vflip"), (p[1.0] + v[1.0]) / 2), ((1.5, "vflip"), (p[1.5] + v[1.5]) / 2),
+                          (("1+1.5", "mean"), (p[1.0] + p[1.5]) / 2), ((1.5, None), p[1.5])):
+            m = disparity_metrics(pred, gt, valid)
+            want.setdefault(key, []).append((m["epe"], m["bad2"]))
+    for key, vals in want.items():
+        assert rows[key]["epe"] == pytest.approx(np.mean([e for e, _ in vals]), rel=1e-5)
+        assert rows[key]["bad2"] == pytest.approx(np.mean([b for _, b in vals]), rel=1e-5)
+    assert rows[(1.0, "vflip")]["epe"] != pytest.approx(rows[(1.0, None)]["epe"], rel=1e-4)
+
 def test_real_adaptation_reports_a_half_size_column_predicted_at_another_scale(tmp_path):
     ra = _load("real_adaptation")
     assert [n for n, _, _ in ra.sizes()] == ["stored", "half"]
