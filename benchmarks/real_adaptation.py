@@ -23,7 +23,8 @@ Rows (each self-training row: ``--seeds`` seeds, mean and spread):
 The student of each run is the one chosen by the label-free criterion
 (``select=unsupervised``, computed on the run's own unlabelled images); the last student is
 reported too. Every run also logs the half-size EPE of the ``test`` split at each selection check
-(``--curve-size``/``--curve-infer-scale``: another size, e.g. the one the recipe predicts at; labels read for this report only, never for training or choice), from which Spearman's rho
+(``--curve-size``/``--curve-infer-scale``: another size, e.g. the one the recipe predicts at;
+labels read for this report only, never for training or choice), from which Spearman's rho
 between the label-free score and the true EPE across checkpoints is computed per seed.
 
 Metrics: mean over scenes of per-scene EPE (px) and bad-2 (%), all GT pixels, at the stored size
