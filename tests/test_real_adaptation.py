@@ -238,7 +238,6 @@ def test_select_modes(init_ckpt, tmp_path):
     assert best["step"] == min(val, key=val.get)
 
 
-
 @pytest.mark.parametrize("ema_every", [1, "never"])
 def test_validation_at_an_inference_scale_and_a_frozen_teacher_scored_once(init_ckpt, tmp_path, ema_every):
     """val_scale=1.5: the logged validation EPE is that of the saved student predicted at 1.5x its

@@ -565,6 +565,7 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
                 m = validate(student, val_ds, iters=cfg.val_iters, device=device, scale=cfg.val_scale)
                 start.update({f"val_student_{k}": v for k, v in m.items()})
                 start.update({f"val_teacher_{k}": v for k, v in m.items()})
+                teacher_val.update(version=teacher.version, metrics=m)  # the teacher starts as the student
             start.update(selector.score(student, start))
             logger.write({"step": 0, **start})
             selector.consider(student, 0, start, meta)
