@@ -25,9 +25,11 @@ Variants (all with batch 4 crops of 96x192, the defaults of ``SelfTrainConfig`` 
              instead of any pseudo-label (labels read: a bound on how far ``--steps`` steps of this
              student and recipe can fit the images' labels; ``select=last``)
 
-With ``--curve`` the half-size EPE of the (same, train) images is logged at every selection check
-(read for this report only), and Spearman's rho between it and the selection score (and each of
-the score's terms) across the checks is stored per variant.
+With ``--curve`` the half-size EPE and bad-2 of the (same, train) images are logged at every
+selection check (read for this report only), and Spearman's rho between the EPE and the selection
+score (and each of the score's terms) across the checks is stored per variant. ``--curve-size
+stored --curve-infer-scale 1.5`` logs them at the size the ``anchored-wide`` students are used at
+instead (the stored views predicted at 1.5x).
 
     python benchmarks/real_recipe.py --root ../shared/data/real --steps 100 --threads 1
 """
@@ -44,6 +46,15 @@ import torch
 from _common import git_commit, selftrain_overrides
 
 SIZES = (("half", 0.5), ("stored", 1.0))
+
+
+def curve_config(root: str, every: int, size: str = "half", infer_scale: float = 1.0) -> dict:
+    """The SelfTrainConfig keys that log the ``train`` images' EPE every ``every`` steps, at
+    ``size`` ('half' or 'stored') predicted at ``infer_scale`` times it."""
+    from cststereo.engine.batches import DatasetSpec
+
+    return dict(val_every=every, val_scale=infer_scale,
+                val_dataset=DatasetSpec("folder", {"root": root, "split": "train", "scale": dict(SIZES)[size]}))
 
 
 def variants(root: str):
@@ -95,12 +106,19 @@ def main(argv=None) -> int:
     p.add_argument("--checks", type=int, default=5, help="selection checks per run")
     p.add_argument("--curve", action="store_true",
                    help="log the train images' half-size EPE at every check (report only) and rho")
+    p.add_argument("--curve-size", choices=[n for n, _ in SIZES], default="half",
+                   help="with --curve: the size of the train views whose EPE is logged")
+    p.add_argument("--curve-infer-scale", type=float, default=1.0, metavar="S",
+                   help="with --curve: predict those views at S times their size (e.g. --curve-size "
+                        "stored --curve-infer-scale 1.5 for anchored-wide)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="SelfTrainConfig override for every variant run (e.g. lr=3e-4); the row's "
                         "name gets the overrides appended")
     p.add_argument("--work", default="runs/real_recipe")
     p.add_argument("--json", default="docs/real_recipe.json")
     args = p.parse_args(argv)
+    if not args.curve_infer_scale > 0:
+        p.error(f"--curve-infer-scale must be > 0, got {args.curve_infer_scale}")
     overrides = selftrain_overrides(p, args.set)
     torch.set_num_threads(args.threads)
 
@@ -121,12 +139,7 @@ def main(argv=None) -> int:
         name = variant + suffix
         ema_every = args.ema_every if args.ema_every == "never" else int(args.ema_every)
         every = args.steps // args.checks
-        curve = {}
-        if args.curve:
-            from cststereo.engine.batches import DatasetSpec
-
-            curve = dict(val_every=every, val_dataset=DatasetSpec(
-                "folder", {"root": args.root, "split": "train", "scale": 0.5}))
+        curve = curve_config(args.root, every, args.curve_size, args.curve_infer_scale) if args.curve else {}
         cfg = SelfTrainConfig(**{"init": args.init, "steps": args.steps, "ema_every": ema_every, "seed": args.seed,
                                  "select": "unsupervised", "select_every": every, "save_every": every,
                                  **curve, **over})
@@ -141,8 +154,9 @@ def main(argv=None) -> int:
             log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
             checks = [r for r in log if "select_score" in r and "val_student_epe" in r]
             keys = [k for k in ("select_score", "select_photo", "select_anchor") if all(k in r for r in checks)]
-            row["checks"] = [{"step": r["step"], "epe": r["val_student_epe"], **{k: r[k] for k in keys}}
-                             for r in checks]
+            row["curve"] = {"size": args.curve_size, "infer_scale": args.curve_infer_scale}
+            row["checks"] = [{"step": r["step"], "epe": r["val_student_epe"], "bad2": r.get("val_student_bad2"),
+                              **{k: r[k] for k in keys}} for r in checks]
             row["rho"] = {k: spearman([r[k] for r in checks], [r["val_student_epe"] for r in checks])
                           for k in keys}
         for tag, key in (("selected", "best_student"), ("last", "student")):

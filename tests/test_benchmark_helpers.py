@@ -315,3 +315,17 @@ def test_real_recipe_variants_are_valid_self_training_configs():
         SelfTrainConfig(init="selective_igev_tiny-synth", **over)
     wide = variants["anchored-wide"]
     assert [d.kwargs["scale"] for d in wide["datasets"]] == [1.0, 1.5] and wide["volume_max_disp"] == 192
+
+
+def test_real_recipe_curve_is_logged_at_the_size_and_scale_asked_for():
+    """``--curve-size stored --curve-infer-scale 1.5`` validates the stored-size train views
+    predicted at 1.5x (the size anchored-wide's students are used at); the default, half size x1."""
+    from cststereo.engine.selftrain import SelfTrainConfig
+
+    rr = _load("real_recipe")
+    wide = SelfTrainConfig(init="selective_igev_tiny-synth", **rr.variants("scenes")["anchored-wide"],
+                           **rr.curve_config("scenes", 25, "stored", 1.5))
+    assert (wide.val_every, wide.val_scale) == (25, 1.5)
+    assert wide.val_dataset.kwargs == {"root": "scenes", "split": "train", "scale": 1.0}
+    half = rr.curve_config("scenes", 10)
+    assert half["val_scale"] == 1.0 and half["val_dataset"].kwargs["scale"] == 0.5
