@@ -11,7 +11,10 @@ With ``--edges`` the matched pixels are also split into those near a GT disparit
 px of a step of more than 1 px between neighbouring GT pixels, :func:`edge_mask`) and the rest.
 With ``--fuse`` each model also gets a row "LABEL + SGBM": its prediction with SGBM's checked
 disparity put in where SGBM has one (``cststereo predict --fuse-sgbm``), SGBM searched from the
-model's own prediction as the self-training anchors are (no label read for it).
+model's own prediction as the self-training anchors are (no label read for it). With
+``--infer-scale S`` the models predict the views resized by S (``cststereo evaluate --scale S``,
+e.g. 1.5 for the stored-size views of a ``real-wide`` student), scored at the scene's size; SGBM
+stays at the scene's size.
 
     python benchmarks/anchor_gap.py --root ../shared/data/real --split test \\
         --model pretrained=selective_igev_tiny-synth --model student=runs/x/best_student.safetensors
@@ -58,14 +61,19 @@ def main(argv=None) -> int:
                    help="also score each model fused with SGBM (predict --fuse-sgbm), label-free range")
     p.add_argument("--edges", action="store_true",
                    help="also split SGBM's matched pixels into near / away from GT disparity edges")
+    p.add_argument("--infer-scale", type=float, default=1.0, metavar="S",
+                   help="the models predict the views resized by S (evaluate --scale S); SGBM at x1")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
+    if not args.infer_scale > 0:
+        p.error(f"--infer-scale must be > 0, got {args.infer_scale}")
     torch.set_num_threads(args.threads)
 
     from cststereo import metrics as M
     from cststereo.baselines import fill_holes, fuse_sgbm, sgbm_views
     from cststereo.data.registry import build_dataset
+    from cststereo.engine.evaluate import predict
     from cststereo.engine.selftrain import full_prediction
     from cststereo.models import load_checkpoint
 
@@ -73,7 +81,7 @@ def main(argv=None) -> int:
     models = {label: load_checkpoint(ckpt) for label, ckpt in parse_models(p, args.model, ("SGBM",)).items()}
     result = {"commit": commit, "date": time.strftime("%Y-%m-%d"), "split": args.split,
               "models": dict(m.partition("=")[::2] for m in args.model), "command": "python " + " ".join(sys.argv),
-              "scales": {}}
+              "infer_scale": args.infer_scale, "scales": {}}
     regions = REGIONS + (EDGE_REGIONS if args.edges else ())
     for scale in args.scale:
         names = ["SGBM", *models] + ([f"{n} + SGBM" for n in models] if args.fuse else [])
@@ -92,7 +100,11 @@ def main(argv=None) -> int:
             share.append(float(masks["matched"].sum() / ok.sum()))
             preds = {"SGBM": fill_holes(np.nan_to_num(raw, nan=0.0))}
             for n, m in models.items():
-                preds[n] = full_prediction(m, s.left, s.right, "cpu").numpy()[0]
+                if args.infer_scale == 1.0:
+                    preds[n] = full_prediction(m, s.left, s.right, "cpu").numpy()[0]
+                else:
+                    with torch.inference_mode():
+                        preds[n] = predict(m, s.left[None], s.right[None], scale=args.infer_scale).disp[0, 0].numpy()
                 if args.fuse:
                     preds[f"{n} + SGBM"] = fuse_sgbm(preds[n], s.left, s.right)[0]
             for name, d in preds.items():

@@ -278,6 +278,38 @@ def test_anchor_gap_edge_mask_by_hand():
         [False] * 4 + [True] * 4 + [False] * 2
 
 
+def test_anchor_gap_infer_scale_scores_the_enlarged_prediction(tmp_path, init_ckpt):
+    """--infer-scale 1.5: a model's "all" row is its evaluate --scale 1.5 prediction scored
+    independently; SGBM's row is the same as at x1 (SGBM is not enlarged)."""
+    pytest.importorskip("cv2")
+    import json
+
+    from cststereo import metrics as M
+    from cststereo.data.registry import build_dataset
+    from cststereo.engine.demo import REAL_DEMO
+    from cststereo.engine.evaluate import predict
+    from cststereo.models import load_checkpoint
+
+    scene = sorted((REAL_DEMO / "test" / "left").iterdir())[0].stem
+    _scene_folder(tmp_path, [scene], {"test": [scene]})
+    ag, tables = _load("anchor_gap"), {}
+    for s in (1.0, 1.5):
+        out = tmp_path / f"g{s}.json"
+        assert ag.main(["--root", str(tmp_path), "--model", f"m={init_ckpt}", "--scale", "0.5",
+                        "--infer-scale", str(s), "--json", str(out)]) == 0
+        tables[s] = json.loads(out.read_text())["scales"]["0.5"]["table"]
+    sample = build_dataset("folder", root=str(tmp_path), split="test", scale=0.5)[0]
+    with torch.inference_mode():
+        d = predict(load_checkpoint(init_ckpt), sample.left[None], sample.right[None], scale=1.5).disp[0, 0]
+    gt = sample.disp[0].numpy()
+    valid = sample.valid[0].numpy() if sample.valid is not None else None
+    want = M.disparity_metrics(d.numpy(), gt, M.metric_mask(gt, valid))
+    assert tables[1.5]["m"]["all"]["epe"] == pytest.approx(want["epe"], rel=1e-5)
+    assert tables[1.5]["m"]["all"]["bad2"] == pytest.approx(want["bad2"], rel=1e-5)
+    assert tables[1.5]["SGBM"] == tables[1.0]["SGBM"]
+    assert abs(tables[1.5]["m"]["all"]["epe"] - tables[1.0]["m"]["all"]["epe"]) > 1e-3
+
+
 def test_anchor_gap_edges_split_the_matched_pixels(tmp_path, init_ckpt):
     """--edges: on one scene the near-edge and away-from-edge regions partition SGBM's matched
     pixels, so their bad-2 and EPE, weighted by their shares, give the matched region's."""
