@@ -105,7 +105,8 @@ def main(argv=None) -> int:
     p.add_argument("--only", nargs="*")
     p.add_argument("--checks", type=int, default=5, help="selection checks per run")
     p.add_argument("--curve", action="store_true",
-                   help="log the train images' EPE and bad-2 at every check (report only; half size unless --curve-size) and rho")
+                   help="log the train images' EPE and bad-2 at every check (report only; half size "
+                        "unless --curve-size) and rho")
     p.add_argument("--curve-size", choices=[n for n, _ in SIZES], default="half",
                    help="with --curve: the size of the train views whose EPE is logged")
     p.add_argument("--curve-infer-scale", type=float, default=1.0, metavar="S",
