@@ -35,6 +35,11 @@ and at half size (disparities in pixels of the size evaluated).
 A run cut short (a stopped session, a lost machine) goes on with the same command plus
 ``--resume``: finished runs in ``--work`` are evaluated again, a stopped one continues from its
 last checkpoint exactly (the same students as an uninterrupted run).
+
+Seeds may also be run apart (other sessions or machines) and reported together: ``--first-seed 1
+--seeds 2`` runs seeds 1 and 2, and ``--merge A.json B.json --out R.md --json R.json`` writes one
+report of the seeds of several results of the same settings (it refuses results whose settings,
+rows, seeds or pretrained/SGBM numbers do not agree).
 """
 from __future__ import annotations
 
@@ -185,6 +190,66 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     return res
 
 
+def _seed_text(result: dict) -> str:
+    seeds = result.get("seed_list", list(range(result["seeds"])))
+    return f"{len(seeds)}" + ("" if seeds == list(range(len(seeds))) else f" ({', '.join(map(str, seeds))})")
+
+
+# What results of one measurement must share to be merged (the rest may differ: commit, minutes, ...).
+MERGE_KEYS = ("init", "steps", "batch_size", "crop", "train_scale", "ema_every", "ema_decay", "lr", "check_every",
+              "source_per_batch", "source_preset", "overrides", "half_infer_scale", "stored_infer_scale",
+              "curve_size", "curve_infer_scale")
+
+
+def merge_results(results: list[dict]) -> dict:
+    """One result of the seeds of several results of the same settings (run apart with
+    ``--first-seed``): the self-training rows' per-seed values, rho and runs in seed order; the
+    single-value rows (pretrained, SGBM) must agree. ``ValueError`` names what does not match."""
+    if len(results) < 2:
+        raise ValueError("--merge needs two or more result files")
+    first = results[0]
+    for i, res in enumerate(results[1:], 2):
+        for key in MERGE_KEYS:
+            if res.get(key) != first.get(key):
+                raise ValueError(f"result {i} differs from result 1 in {key!r}: {res.get(key)!r} against "
+                                 f"{first.get(key)!r}; only results of the same settings can be merged")
+        if [r["name"] for r in res["rows"]] != [r["name"] for r in first["rows"]]:
+            raise ValueError(f"result {i} has other rows than result 1; run both with the same --rows")
+    seeds = [s for res in results for s in res.get("seed_list", list(range(res["seeds"])))]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"a seed is in more than one result ({seeds}); run the others with --first-seed")
+    order = sorted(range(len(seeds)), key=seeds.__getitem__)
+    rows = []
+    for i, row in enumerate(first["rows"]):
+        parts = [res["rows"][i] for res in results]
+        if "runs" not in row and "last student" not in row["name"]:  # pretrained, SGBM: one value each
+            for j, part in enumerate(parts[1:], 2):
+                if not all(math.isclose(a, b, rel_tol=1e-6) for s in row["values"] for k in row["values"][s]
+                           for a, b in zip(row["values"][s][k], part["values"][s][k])):
+                    raise ValueError(f"row {row['name']!r} of result {j} differs from result 1: the data or "
+                                     "the start model changed between them")
+            rows.append(row)
+            continue
+        merged = {**row, "values": {s: {k: [] for k in row["values"][s]} for s in row["values"]}}
+        for key in ("rho", "selected_steps", "runs"):
+            if key in row:
+                merged[key] = [x for part in parts for x in part[key]]
+                merged[key] = [merged[key][j] for j in order]
+        for s in row["values"]:
+            for k in row["values"][s]:
+                vals = [x for part in parts for x in part["values"][s][k]]
+                merged["values"][s][k] = [vals[j] for j in order]
+        rows.append(merged)
+    return {**first, "rows": rows, "seeds": len(seeds), "seed_list": sorted(seeds),
+            "commit": ", ".join(dict.fromkeys(res["commit"] for res in results)),
+            "date": ", ".join(dict.fromkeys(res["date"] for res in results)),
+            "minutes": sum(res["minutes"] for res in results),
+            "command": "; ".join(res["command"] for res in results),
+            "notes": [n for res in results for n in res.get("notes", [])]
+                     + [f"merged from {len(results)} results (seeds {', '.join(map(str, sorted(seeds)))}); "
+                        "the minutes are their sum"]}
+
+
 def _mean_spread(vals: list[float]) -> tuple[float, float]:
     if not vals:
         return float("nan"), float("nan")
@@ -212,7 +277,7 @@ def write_report(path: Path, result: dict) -> None:
         f"student chosen by the label-free criterion every {result['check_every']} steps"
         + ("; for every run (--set) " + ", ".join(f"{k}={v}" for k, v in result["overrides"].items())
            if result.get("overrides") else "") +
-        f". Seeds: {result['seeds']}.",
+        f". Seeds: {_seed_text(result)}.",
         "",
         "Evaluated on the `test` split (7 scenes of scene families absent from `train`); mean over "
         "scenes of per-scene EPE and bad-2 over all GT pixels; 'stored' = the files' size (disparity "
@@ -278,9 +343,15 @@ def write_report(path: Path, result: dict) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                                  allow_abbrev=False)
-    ap.add_argument("--root", required=True, help="folder with left/ right/ disp/ splits.json")
+    ap.add_argument("--root", help="folder with left/ right/ disp/ splits.json (needed unless --merge)")
     ap.add_argument("--init", default="raft_stereo_tiny-synth", help="start checkpoint (name or file)")
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=3, help="self-training runs per row (default 3)")
+    ap.add_argument("--first-seed", type=int, default=0, metavar="N",
+                    help="the first seed: runs seeds N .. N+seeds-1 (to run a measurement's seeds apart, "
+                         "then --merge their results)")
+    ap.add_argument("--merge", nargs="+", metavar="JSON",
+                    help="write one report (--out, --json) of the seeds of these results of the same "
+                         "settings instead of running anything")
     ap.add_argument("--steps", type=int, default=80)
     ap.add_argument("--check-every", type=int, default=20)
     ap.add_argument("--batch-size", type=int, default=4)
@@ -324,6 +395,19 @@ def main() -> None:
     ap.add_argument("--out", default="docs/real_adaptation.md")
     ap.add_argument("--json", default="docs/real_adaptation.json")
     args = ap.parse_args()
+    if args.merge:
+        try:
+            result = merge_results([json.loads(Path(f).read_text()) for f in args.merge])
+        except (OSError, ValueError, KeyError) as exc:  # a missing file, bad JSON, settings that differ
+            ap.error(f"--merge: {exc}")
+        Path(args.json).write_text(json.dumps(result, indent=1, default=float))
+        write_report(Path(args.out), result)
+        print(f"wrote {args.out} and {args.json} (seeds {', '.join(map(str, result['seed_list']))})")
+        return
+    if not args.root:
+        ap.error("--root is required (the folder of scenes with splits.json)")
+    if args.seeds < 1 or args.first_seed < 0:
+        ap.error(f"--seeds must be >= 1 and --first-seed >= 0, got {args.seeds} and {args.first_seed}")
     unknown = [r.strip() for r in args.rows.split(",") if r.strip() and r.strip() not in ROWS]
     if unknown:
         ap.error(f"unknown row(s) {', '.join(unknown)}; choose from {', '.join(ROWS)}")
@@ -374,7 +458,7 @@ def main() -> None:
     for name, overrides, split in plan:
         row = {"name": name, "values": {}, "rho": [], "selected_steps": [], "runs": []}
         last_row = {"name": name + ", last student", "values": {}}
-        for seed in range(args.seeds):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             tag = re.sub(r"[^a-z0-9]+", "_", name.split(" (")[0].lower()).strip("_")
             res = run_selftrain(args, args.init, split, seed, overrides, work / f"{tag}_seed{seed}")
             row["runs"].append(res)
@@ -399,6 +483,7 @@ def main() -> None:
         "command": "python " + " ".join(sys.argv), "steps": args.steps, "batch_size": args.batch_size,
         "crop": list(args.crop), "train_scale": args.train_scale, "ema_every": args.ema_every,
         "ema_decay": args.ema_decay, "lr": args.lr, "check_every": args.check_every, "seeds": args.seeds,
+        "seed_list": list(range(args.first_seed, args.first_seed + args.seeds)),
         "source_per_batch": args.source_per_batch, "source_preset": args.source_preset, "notes": notes,
         "overrides": args.overrides, "confidence": confidence, "half_infer_scale": args.half_infer_scale,
         "stored_infer_scale": args.stored_infer_scale, "curve_size": args.curve_size,

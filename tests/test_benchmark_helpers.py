@@ -189,6 +189,10 @@ def test_real_adaptation_resume_continues_a_stopped_run_exactly(tmp_path, init_c
         row = next(r for r in result["rows"] if r["name"] == "CST (soft)")
         return row["runs"][0], result["notes"]
 
+    one, _ = run("seed1", 1, "--first-seed", "1")  # a seed run apart: its own directory and seed
+    assert json.loads((tmp_path / "seed1" / "cst_seed1" / "config.json").read_text())["seed"] == 1
+    assert json.loads((tmp_path / "seed1_1--first-seed_1.json").read_text())["seed_list"] == [1]
+
     whole, _ = run("whole", 3)
     assert whole["resumed_from"] is None
     for size in ("stored", "half"):  # the per-scene numbers are those the means are taken of
@@ -361,3 +365,73 @@ def test_real_recipe_curve_is_logged_at_the_size_and_scale_asked_for():
     assert wide.val_dataset.kwargs == {"root": "scenes", "split": "train", "scale": 1.0}
     half = rr.curve_config("scenes", 10)
     assert half["val_scale"] == 1.0 and half["val_dataset"].kwargs["scale"] == 0.5
+
+
+def _adaptation_result(seeds: list[int], epes: list[float], pre: float = 3.0, **settings) -> dict:
+    """A real_adaptation result of one self-training row over ``seeds`` (its EPEs ``epes``)."""
+    half = [e / 2 for e in epes]
+    return {"rows": [{"name": "pretrained", "values": {"stored": {"epe": [pre]}, "half": {"epe": [pre / 2]}}},
+                     {"name": "CST (soft)", "values": {"stored": {"epe": epes}, "half": {"epe": half}},
+                      "rho": [0.1 * s for s in seeds], "selected_steps": [10 * s for s in seeds],
+                      "runs": [{"seed": s} for s in seeds]},
+                     {"name": "CST (soft), last student", "values": {"stored": {"epe": epes}, "half": {"epe": half}}}],
+            "commit": f"c{seeds[0]}", "date": "d", "minutes": 10.0 * len(seeds), "threads": 2,
+            "command": f"x --first-seed {seeds[0]}", "init": "m", "steps": 400, "batch_size": 4, "crop": [96, 192],
+            "train_scale": [0.5], "ema_every": 20, "ema_decay": 0.99, "lr": 1e-4, "check_every": 50,
+            "seeds": len(seeds), "seed_list": seeds, "source_per_batch": 0, "source_preset": "source_wide",
+            "notes": [], **settings}
+
+
+def test_real_adaptation_merges_seeds_run_apart_in_seed_order(tmp_path):
+    ra = _load("real_adaptation")
+    merged = ra.merge_results([_adaptation_result([2], [5.0]), _adaptation_result([0, 1], [3.0, 4.0])])
+    assert merged["seed_list"] == [0, 1, 2] and merged["seeds"] == 3 and merged["minutes"] == 30.0
+    row = merged["rows"][1]
+    assert row["values"]["stored"]["epe"] == [3.0, 4.0, 5.0] and row["values"]["half"]["epe"] == [1.5, 2.0, 2.5]
+    assert row["rho"] == pytest.approx([0.0, 0.1, 0.2]) and row["selected_steps"] == [0, 10, 20]
+    assert [r["seed"] for r in row["runs"]] == [0, 1, 2]
+    assert merged["rows"][2]["values"]["stored"]["epe"] == [3.0, 4.0, 5.0]  # the last-student row too
+    assert merged["rows"][0]["values"]["stored"]["epe"] == [3.0]  # pretrained once, not repeated
+    ra.write_report(tmp_path / "r.md", merged)
+    text = (tmp_path / "r.md").read_text()
+    assert "Seeds: 3." in text and "| CST (soft) | 4.00 +- 1.00 | n/a | 2.00 +- 0.50 | n/a |" in text
+    ra.write_report(tmp_path / "one.md", _adaptation_result([2], [5.0]))
+    assert "Seeds: 1 (2)." in (tmp_path / "one.md").read_text()  # a seed other than 0 is named
+    # what cannot be one measurement is refused, naming why
+    with pytest.raises(ValueError, match="'steps'"):
+        ra.merge_results([_adaptation_result([0], [3.0]), _adaptation_result([1], [4.0], steps=200)])
+    with pytest.raises(ValueError, match="more than one result"):
+        ra.merge_results([_adaptation_result([0], [3.0]), _adaptation_result([0, 1], [3.0, 4.0])])
+    with pytest.raises(ValueError, match="'pretrained' of result 2 differs"):
+        ra.merge_results([_adaptation_result([0], [3.0]), _adaptation_result([1], [4.0], pre=3.1)])
+    with pytest.raises(ValueError, match="two or more"):
+        ra.merge_results([_adaptation_result([0], [3.0])])
+
+
+def test_real_adaptation_merge_is_a_command_that_refuses_bad_files(tmp_path, capsys):
+    import json
+
+    ra = _load("real_adaptation")
+    files = []
+    for seeds, epes in (([0], [3.0]), ([1], [4.0])):
+        files.append(tmp_path / f"s{seeds[0]}.json")
+        files[-1].write_text(json.dumps(_adaptation_result(seeds, epes)))
+    out = tmp_path / "m.json"
+
+    def main(*argv):
+        old, sys.argv = sys.argv, ["x", *argv]
+        try:
+            ra.main()
+        finally:
+            sys.argv = old
+
+    main("--merge", *map(str, files), "--out", str(tmp_path / "m.md"), "--json", str(out))
+    assert json.loads(out.read_text())["rows"][1]["values"]["stored"]["epe"] == [3.0, 4.0]
+    assert "Seeds: 2." in (tmp_path / "m.md").read_text()
+    for bad, why in ((tmp_path / "missing.json", "No such file"), (tmp_path / "m.md", "Expecting value")):
+        with pytest.raises(SystemExit):
+            main("--merge", str(files[0]), str(bad), "--out", str(tmp_path / "x.md"), "--json", str(tmp_path / "x.json"))
+        assert why in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main("--seeds", "1")  # not merging: --root is needed
+    assert "--root is required" in capsys.readouterr().err
