@@ -7,6 +7,9 @@ import subprocess
 import time
 from pathlib import Path
 
+# The named sizes of a folder of real scenes (real_adaptation, real_recipe): the dataset scale of each.
+VIEW_SCALES = {"half": 0.5, "stored": 1.0}
+
 
 def selftrain_overrides(parser, items: list[str]) -> dict:
     """``--set KEY=VALUE`` items as SelfTrainConfig overrides, checked now (an unknown key or a bad

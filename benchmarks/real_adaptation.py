@@ -55,10 +55,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from _common import git_commit, selftrain_overrides
+from _common import VIEW_SCALES, git_commit, selftrain_overrides
 
 SIZES = (("stored", 1.0, 1.0), ("half", 0.5, 1.0))  # (column, dataset scale, inference scale)
-CURVE_SCALES = {"half": 0.5, "stored": 1.0}  # --curve-size: the dataset scale of the rho curve
 
 
 def curve_label(result: dict) -> str:
@@ -150,7 +149,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
 
     unls = tuple(DatasetSpec("folder", {"root": args.root, "split": unl_split, "scale": s})
                  for s in args.train_scale)  # several scales: one dataset each, equal weight
-    val = DatasetSpec("folder", {"root": args.root, "split": "test", "scale": CURVE_SCALES[args.curve_size]})
+    val = DatasetSpec("folder", {"root": args.root, "split": "test", "scale": VIEW_SCALES[args.curve_size]})
     labelled, n_lab, datasets, select = (), args.source_per_batch, unls, "unsupervised"
     if args.source_per_batch:
         labelled = (DatasetSpec("synthetic", {"preset": args.source_preset, "n": 100_000,
@@ -381,7 +380,7 @@ def main() -> None:
                     help="also score the stored-size views predicted at S times their size, a column "
                          "'stored xS' (a student self-trained at that size, e.g. --train-scale 1 1.5 with "
                          "--set volume_max_disp=192 for the tiny IGEV models); choose S on train")
-    ap.add_argument("--curve-size", choices=sorted(CURVE_SCALES), default="half",
+    ap.add_argument("--curve-size", choices=sorted(VIEW_SCALES), default="half",
                     help="the size of the test views whose EPE is logged at every check for rho")
     ap.add_argument("--curve-infer-scale", type=float, default=1.0, metavar="S",
                     help="predict those views at S times their size for the rho curve (the scale the "

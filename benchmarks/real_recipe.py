@@ -43,9 +43,9 @@ from pathlib import Path
 
 import torch
 
-from _common import git_commit, selftrain_overrides
+from _common import VIEW_SCALES, git_commit, selftrain_overrides
 
-SIZES = (("half", 0.5), ("stored", 1.0))
+SIZES = tuple(VIEW_SCALES.items())  # (name, dataset scale): half, stored
 
 
 def curve_config(root: str, every: int, size: str = "half", infer_scale: float = 1.0) -> dict:
@@ -54,7 +54,7 @@ def curve_config(root: str, every: int, size: str = "half", infer_scale: float =
     from cststereo.engine.batches import DatasetSpec
 
     return dict(val_every=every, val_scale=infer_scale,
-                val_dataset=DatasetSpec("folder", {"root": root, "split": "train", "scale": dict(SIZES)[size]}))
+                val_dataset=DatasetSpec("folder", {"root": root, "split": "train", "scale": VIEW_SCALES[size]}))
 
 
 def variants(root: str):
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     p.add_argument("--curve", action="store_true",
                    help="log the train images' EPE and bad-2 at every check (report only; half size "
                         "unless --curve-size) and rho")
-    p.add_argument("--curve-size", choices=[n for n, _ in SIZES], default="half",
+    p.add_argument("--curve-size", choices=list(VIEW_SCALES), default="half",
                    help="with --curve: the size of the train views whose EPE is logged")
     p.add_argument("--curve-infer-scale", type=float, default=1.0, metavar="S",
                    help="with --curve: predict those views at S times their size (e.g. --curve-size "
