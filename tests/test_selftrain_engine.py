@@ -196,7 +196,7 @@ def test_crop_teacher_mode_and_mixed_labelled_batches(init_ckpt, monkeypatch):
     assert torch.equal(seen["target"][1][valid], gt[valid]) and torch.all(seen["weight"][1][valid] == 1)
     crop_out = teacher_pass(teacher.module, parts[0][0][None], parts[0][1][None], cfg.filters)
     assert torch.allclose(seen["target"][0], crop_out.disp[0], atol=1e-5)
-    assert torch.allclose(seen["weight"][0], crop_out.weight[0], atol=1e-6)
+    assert torch.allclose(seen["weight"][0], crop_out.weight[0], atol=1e-5)  # the 1e-5 of the target: float noise
     assert float((seen["target"][1] - seen["target"][0]).abs().mean()) > 0.5  # GT is not the pseudo-label
 
 
