@@ -189,8 +189,13 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     return res
 
 
+def _seeds(result: dict) -> list[int]:
+    """The seeds of a result (one written before --first-seed: 0 .. seeds-1)."""
+    return result.get("seed_list", list(range(result["seeds"])))
+
+
 def _seed_text(result: dict) -> str:
-    seeds = result.get("seed_list", list(range(result["seeds"])))
+    seeds = _seeds(result)
     return f"{len(seeds)}" + ("" if seeds == list(range(len(seeds))) else f" ({', '.join(map(str, seeds))})")
 
 
@@ -214,10 +219,15 @@ def merge_results(results: list[dict]) -> dict:
                                  f"{first.get(key)!r}; only results of the same settings can be merged")
         if [r["name"] for r in res["rows"]] != [r["name"] for r in first["rows"]]:
             raise ValueError(f"result {i} has other rows than result 1; run both with the same --rows")
-    seeds = [s for res in results for s in res.get("seed_list", list(range(res["seeds"])))]
+    seeds = [s for res in results for s in _seeds(res)]
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"a seed is in more than one result ({seeds}); run the others with --first-seed")
     order = sorted(range(len(seeds)), key=seeds.__getitem__)
+
+    def in_seed_order(lists):  # one list per result -> one list in seed order
+        flat = [x for part in lists for x in part]
+        return [flat[j] for j in order]
+
     rows = []
     for i, row in enumerate(first["rows"]):
         parts = [res["rows"][i] for res in results]
@@ -232,12 +242,10 @@ def merge_results(results: list[dict]) -> dict:
         merged = {**row, "values": {s: {k: [] for k in row["values"][s]} for s in row["values"]}}
         for key in ("rho", "selected_steps", "runs"):
             if key in row:
-                merged[key] = [x for part in parts for x in part[key]]
-                merged[key] = [merged[key][j] for j in order]
+                merged[key] = in_seed_order(part[key] for part in parts)
         for s in row["values"]:
             for k in row["values"][s]:
-                vals = [x for part in parts for x in part["values"][s][k]]
-                merged["values"][s][k] = [vals[j] for j in order]
+                merged["values"][s][k] = in_seed_order(part["values"][s][k] for part in parts)
         rows.append(merged)
     return {**first, "rows": rows, "seeds": len(seeds), "seed_list": sorted(seeds),
             "commit": ", ".join(dict.fromkeys(res["commit"] for res in results)),
@@ -446,6 +454,7 @@ def main() -> None:
             confidence[name] = confidence_per_scene(model, args.root, sc)
             print("confidence", name, "done", flush=True)
     wanted = [r.strip() for r in args.rows.split(",") if r.strip()]
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
     plan = [(name, ov, "train") for key, name, ov in MODES if key in wanted]
     if "transductive" in wanted:
         plan.append(("CST transductive (self-trained on the unlabelled test images)", {}, "test"))
@@ -457,7 +466,7 @@ def main() -> None:
     for name, overrides, split in plan:
         row = {"name": name, "values": {}, "rho": [], "selected_steps": [], "runs": []}
         last_row = {"name": name + ", last student", "values": {}}
-        for seed in range(args.first_seed, args.first_seed + args.seeds):
+        for seed in seeds:
             tag = re.sub(r"[^a-z0-9]+", "_", name.split(" (")[0].lower()).strip("_")
             res = run_selftrain(args, args.init, split, seed, overrides, work / f"{tag}_seed{seed}")
             row["runs"].append(res)
@@ -482,7 +491,7 @@ def main() -> None:
         "command": "python " + " ".join(sys.argv), "steps": args.steps, "batch_size": args.batch_size,
         "crop": list(args.crop), "train_scale": args.train_scale, "ema_every": args.ema_every,
         "ema_decay": args.ema_decay, "lr": args.lr, "check_every": args.check_every, "seeds": args.seeds,
-        "seed_list": list(range(args.first_seed, args.first_seed + args.seeds)),
+        "seed_list": list(seeds),
         "source_per_batch": args.source_per_batch, "source_preset": args.source_preset, "notes": notes,
         "overrides": args.overrides, "confidence": confidence, "half_infer_scale": args.half_infer_scale,
         "stored_infer_scale": args.stored_infer_scale, "curve_size": args.curve_size,

@@ -45,8 +45,6 @@ import torch
 
 from _common import VIEW_SCALES, git_commit, selftrain_overrides
 
-SIZES = tuple(VIEW_SCALES.items())  # (name, dataset scale): half, stored
-
 
 def curve_config(root: str, every: int, size: str = "half", infer_scale: float = 1.0) -> dict:
     """The SelfTrainConfig keys that log the ``train`` images' EPE every ``every`` steps, at
@@ -87,7 +85,7 @@ def score(model, root: str) -> dict:
     from cststereo.engine.evaluate import evaluate
 
     out = {}
-    for name, scale in SIZES:
+    for name, scale in VIEW_SCALES.items():  # half, stored
         t = evaluate(model, build_dataset("folder", root=root, split="train", scale=scale),
                      benchmark=None, progress=False)["tables"]["all"]
         out[name] = {"epe": t["epe"], "bad2": t["bad2"]}
