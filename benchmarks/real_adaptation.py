@@ -205,6 +205,17 @@ MERGE_KEYS = ("init", "steps", "batch_size", "crop", "train_scale", "ema_every",
               "curve_size", "curve_infer_scale")
 
 
+MERGE_NOTE = "merged from "  # the note a merge writes; merging a merged result replaces its note
+
+
+def _merged_runs(result: dict) -> int:
+    """How many runs a result is (1, or a merged result's count; one merged before ``merged_runs``
+    was recorded names it in its note: "merged from N results ...")."""
+    if "merged_runs" in result:
+        return result["merged_runs"]
+    return next((int(n[len(MERGE_NOTE):].split()[0]) for n in result.get("notes", []) if n.startswith(MERGE_NOTE)), 1)
+
+
 def merge_results(results: list[dict]) -> dict:
     """One result of the seeds of several results of the same settings (run apart with
     ``--first-seed``): the self-training rows' per-seed values, rho and runs in seed order; the
@@ -223,6 +234,7 @@ def merge_results(results: list[dict]) -> dict:
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"a seed is in more than one result ({seeds}); run the others with --first-seed")
     order = sorted(range(len(seeds)), key=seeds.__getitem__)
+    runs = sum(_merged_runs(res) for res in results)
 
     def in_seed_order(lists):  # one list per result -> one list in seed order
         flat = [x for part in lists for x in part]
@@ -252,8 +264,9 @@ def merge_results(results: list[dict]) -> dict:
             "date": ", ".join(dict.fromkeys(res["date"] for res in results)),
             "minutes": sum(res["minutes"] for res in results),
             "command": "; ".join(res["command"] for res in results),
-            "notes": [n for res in results for n in res.get("notes", [])]
-                     + [f"merged from {len(results)} results (seeds {', '.join(map(str, sorted(seeds)))}); "
+            "merged_runs": runs,
+            "notes": [n for res in results for n in res.get("notes", []) if not n.startswith(MERGE_NOTE)]
+                     + [f"{MERGE_NOTE}{runs} runs (seeds {', '.join(map(str, sorted(seeds)))}); "
                         "the minutes are their sum"]}
 
 

@@ -406,6 +406,16 @@ def test_real_adaptation_merges_seeds_run_apart_in_seed_order(tmp_path):
         ra.merge_results([_adaptation_result([0], [3.0]), _adaptation_result([1], [4.0], pre=3.1)])
     with pytest.raises(ValueError, match="two or more"):
         ra.merge_results([_adaptation_result([0], [3.0])])
+    # a merged result merged again with a third run: one note, counting every run
+    first = ra.merge_results([_adaptation_result([0], [3.0]), _adaptation_result([1], [4.0])])
+    again = ra.merge_results([first, _adaptation_result([2], [5.0])])
+    assert again["rows"][1]["values"]["stored"]["epe"] == [3.0, 4.0, 5.0] and again["merged_runs"] == 3
+    assert [n for n in again["notes"] if n.startswith("merged")] == [
+        "merged from 3 runs (seeds 0, 1, 2); the minutes are their sum"]
+    # one merged before merged_runs was recorded names its count in its note
+    del first["merged_runs"]
+    first["notes"] = ["merged from 2 results (seeds 0, 1); the minutes are their sum"]
+    assert ra.merge_results([first, _adaptation_result([2], [5.0])])["merged_runs"] == 3
 
 
 def test_real_adaptation_merge_is_a_command_that_refuses_bad_files(tmp_path, capsys):
