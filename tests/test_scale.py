@@ -217,7 +217,7 @@ def test_real_preset_is_the_measured_recipe_and_needs_images(tmp_path, capsys):
 
 def test_real_wide_preset_is_the_measured_wide_recipe(tmp_path, capsys):
     """--preset real-wide: the real preset's anchors, lr and frozen BatchNorm2d with 128x256 crops, a
-    frozen teacher and 200 steps (docs/anchors.md, chosen on the real `train` split), from the
+    frozen teacher and 400 steps (docs/anchors.md, chosen on the real `train` split), from the
     shipped Selective-IGEV whose 192 px volume holds the 1.5x views' disparities."""
     from cststereo.config import to_dict
     from cststereo.engine.selftrain import get_preset
@@ -230,6 +230,6 @@ def test_real_wide_preset_is_the_measured_wide_recipe(tmp_path, capsys):
     real = to_dict(get_preset("real"))  # JSON types, like the printed config
     for key in ("init", "anchor", "lr", "strong_augment", "freeze_bn", "batch_size"):
         assert cfg[key] == real[key], key
-    assert (cfg["crop"], cfg["ema_every"], cfg["steps"], cfg["select_every"]) == ([128, 256], "never", 200, 50)
+    assert (cfg["crop"], cfg["ema_every"], cfg["steps"], cfg["select_every"]) == ([128, 256], "never", 400, 50)
     assert [d["kwargs"]["scale"] for d in cfg["datasets"]] == [1.0, 1.5]
     assert load_checkpoint(cfg["init"]).max_disp >= 1.5 * 77  # the real scenes' largest disparity at 1.5x

@@ -42,7 +42,7 @@ Presets (--preset NAME; any key still takes --set):
                BatchNorm2d frozen, K=20, 200 steps; give the images with --unlabelled (best at
                their size and half: --scale 0.5 1)
   real-wide    the same anchors, lr and frozen BatchNorm2d on the images at their size and 1.5x it
-               (--scale 1 1.5) with 128x256 crops, a frozen teacher, 200 steps; then predict at
+               (--scale 1 1.5) with 128x256 crops, a frozen teacher, 400 steps; then predict at
                --scale 1.5 (stored-size views) or 2 (half-size views) while the disparities at that
                scale stay under the model's 192 px volume (docs/anchors.md)
   tiny-target  CST on the synthetic weak-texture target from raft_stereo_tiny-synth (CPU minutes)

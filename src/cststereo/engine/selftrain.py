@@ -701,12 +701,13 @@ PRESETS: dict[str, SelfTrainConfig] = {
     ),
     "real": _REAL,
     # The same anchors, learning rate and frozen BatchNorm2d with the shipped model's 192 px volume
-    # used for enlarged views (docs/anchors.md "The wide recipe for 200 steps", chosen on the real
-    # `train` split): the images at their own size and 1.5x it (--scale 1 1.5), 128x256 crops, the
-    # teacher frozen (its labels and the anchors computed once per image), 200 steps; predict the
-    # images at 1.5x their size (predict/evaluate --scale 1.5) while their disparities x 1.5 stay
-    # inside the volume.
-    "real-wide": replace(_REAL, {"crop": (128, 256), "ema_every": "never", "select_every": 50, "save_every": 50}),
+    # used for enlarged views (docs/anchors.md "The wide recipe for 200 steps" and "real-wide for
+    # 400 steps", chosen on the real `train` split): the images at their own size and 1.5x it
+    # (--scale 1 1.5), 128x256 crops, the teacher frozen (its labels and the anchors computed once
+    # per image), 400 steps; predict the images at 1.5x their size (predict/evaluate --scale 1.5)
+    # while their disparities x 1.5 stay inside the volume.
+    "real-wide": replace(_REAL, {"crop": (128, 256), "ema_every": "never", "steps": 400, "select_every": 50,
+                                 "save_every": 50}),
     # The paper's recipe at full scale (a GPU job): K=100, lambda=0.99, lr 1e-4.
     "paper": SelfTrainConfig(init="", model="raft_stereo", batch_size=8, crop=(320, 720), steps=50_000,
                              ema_every=100, ema_decay=0.99, lr=1e-4, save_every=5000),
