@@ -27,19 +27,19 @@ from _common import git_commit  # noqa: E402
 MAPS = ("w_soft", "w_rc", "w_ic", "lrc", "dde")
 
 
-def parse_variants(parser, items: list[list[str]]) -> dict[str, dict]:
-    """``--variant LABEL KEY=VALUE ...`` -> {label: overrides}, each checked against FilterConfig now."""
+def parse_variants(parser, items: list[list[str]]) -> dict:
+    """``--variant LABEL KEY=VALUE ...`` -> {label: FilterConfig}, the default first; a bad key or
+    value is a parser error before any work."""
     from cststereo.config import parse_overrides, replace
     from cststereo.errors import ConfigError
     from cststereo.selftrain.teacher import FilterConfig
 
-    variants = {"default": {}}
+    variants = {"default": FilterConfig()}
     for label, *sets in items:
         if label in variants:
             parser.error(f"--variant {label!r} is given twice")
         try:
-            variants[label] = parse_overrides(sets)
-            replace(FilterConfig(), variants[label])
+            variants[label] = replace(FilterConfig(), parse_overrides(sets))
         except ConfigError as exc:
             parser.error(f"--variant {label!r}: {exc}")
     return variants
@@ -57,19 +57,17 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     variants = parse_variants(ap, args.variant)
     torch.set_num_threads(args.threads)
-    from cststereo.config import replace
     from cststereo.data.registry import build_dataset
     from cststereo.engine.confidence import evaluate_confidence
     from cststereo.models import load_checkpoint
-    from cststereo.selftrain.teacher import FilterConfig
 
     model = load_checkpoint(args.checkpoint)
     dataset = build_dataset("folder", root=args.root, split=args.split, scale=args.scale)
     print(f"{args.checkpoint} on {args.split} at scale {args.scale:g} (commit {git_commit()}); AUSE, lower is better")
     print(f"{'variant':24s}" + "".join(f"{m:>8s}" for m in MAPS) + "    time")
-    for label, overrides in variants.items():
+    for label, cfg in variants.items():
         t0 = time.perf_counter()
-        res = evaluate_confidence(model, dataset, cfg=replace(FilterConfig(), overrides), progress=False)["filters"]
+        res = evaluate_confidence(model, dataset, cfg=cfg, progress=False)["filters"]
         print(f"{label:24s}" + "".join(f"{res[m]['ause']:8.3f}" if m in res else f"{'n/a':>8s}" for m in MAPS)
               + f" {time.perf_counter() - t0:6.0f} s", flush=True)
     return 0
