@@ -31,6 +31,21 @@ def test_highres_banded_conv_equals_conv(kernel, stride, padding, height):
                 assert out.data_ptr() == y.data_ptr()  # written over its input: no second map
 
 
+@pytest.mark.parametrize("chunk", [1, 700, 10**9])  # one channel map at a time, bands of channels, all at once
+def test_highres_inplace_instance_norm_equals_the_layer(monkeypatch, chunk):
+    monkeypatch.setattr(blocks, "LEAN_CHUNK", chunk)
+    torch.manual_seed(2)
+    x = torch.randn(3, 10, 13, 17) * torch.linspace(0.1, 5, 10).view(1, 10, 1, 1) + 3
+    norm = blocks.InstanceNorm2d(10)
+    want = norm(x)
+    y = x.clone()
+    got = blocks.norm_(norm, y)
+    assert got.data_ptr() == y.data_ptr()  # written over its input
+    mean, std = x.mean((2, 3), keepdim=True), x.var((2, 3), unbiased=False, keepdim=True).add(1e-5).sqrt()
+    torch.testing.assert_close(got, (x - mean) / std, rtol=0, atol=1e-5)  # independent of the layer
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+
+
 @pytest.mark.parametrize("norm", ["instance", "batch", "group", "none"])
 @pytest.mark.parametrize("in_planes, planes, stride", [(8, 8, 1), (8, 16, 2), (8, 16, 1)])
 def test_highres_lean_residual_block_equals_the_ordinary_one(monkeypatch, norm, in_planes, planes, stride):

@@ -56,9 +56,17 @@ def norm_(norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
     identity), else ``norm(x)``; for inference on a tensor nobody else holds (no second copy of a
     full-resolution feature map)."""
     if isinstance(norm, InstanceNorm2d):
-        flat = x.view(x.shape[0], x.shape[1], -1)
-        var, mean = torch.var_mean(flat, dim=2, unbiased=False, keepdim=True)
-        flat.sub_(mean).mul_(torch.rsqrt(var + norm.eps))
+        # group norm (one group per channel) of a band of channels of one image at a time, copied
+        # back: the layer's own kernel (var_mean + in-place ops was ~20x slower on CPU, docs/speed.md)
+        # with a work buffer of at most LEAN_CHUNK values; per-channel statistics make it exact.
+        b, c = x.shape[:2]
+        if x.numel() <= LEAN_CHUNK:
+            return x.copy_(F.group_norm(x, c, eps=norm.eps))
+        step = max(1, min(c, LEAN_CHUNK // max(1, x[0, 0].numel())))
+        for i in range(b):
+            for c0 in range(0, c, step):
+                band = x[i:i + 1, c0:c0 + step]
+                band.copy_(F.group_norm(band, band.shape[1], eps=norm.eps))
         return x
     if isinstance(norm, nn.BatchNorm2d) and not norm.training and norm.running_var is not None:
         scale = torch.rsqrt(norm.running_var + norm.eps)
