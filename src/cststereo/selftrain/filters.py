@@ -63,7 +63,8 @@ def mrpcf(preds: Sequence[torch.Tensor], eps: float = 5.0, tau: float = 2.0
     by ``len(preds)``, Eq. 1), ``w_rc = soft_weight(sigma, eps, tau)`` (decreasing form of Eq. 2).
     """
     stack = _check_maps("mrpcf preds", preds, min_len=2)  # N,B,1,H,W
-    sigma = stack.var(dim=0, unbiased=False)  # B,1,H,W
+    # two-pass population variance; torch.var over the leading dim is ~40x slower on CPU (docs/speed.md)
+    sigma = (stack - stack.mean(dim=0)).square_().mean(dim=0)  # B,1,H,W
     return soft_weight(sigma, eps, tau), sigma
 
 
