@@ -284,6 +284,25 @@ def test_correlation_lookup_matches_grid_sample(backend):
     assert (got - ref).abs().max() < 1e-5
 
 
+@pytest.mark.parametrize("size, bias", [((2, 5, 7, 9), True), ((1, 3, 1, 4), False), ((1, 4, 6, 1), True)])
+def test_conv3x3_to_one_equals_conv2d_forward_and_backward(size, bias):
+    from cststereo.models.update import conv3x3_to_one
+
+    g = torch.Generator().manual_seed(size[-1])
+    x = torch.randn(size, generator=g, requires_grad=True)
+    w = torch.randn(1, size[1], 3, 3, generator=g, requires_grad=True)  # asymmetric taps: a flip would show
+    b = torch.randn(1, generator=g, requires_grad=True) if bias else None
+    want = F.conv2d(x, w, b, padding=1)
+    got = conv3x3_to_one(x, w, b)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    upstream = torch.randn(want.shape, generator=g)
+    grads = lambda out: torch.autograd.grad(out, [x, w] + ([b] if bias else []), upstream)  # noqa: E731
+    for a, c in zip(grads(got), grads(want)):
+        torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="1,C,3,3"):
+        conv3x3_to_one(x, torch.randn(2, size[1], 3, 3), None)
+
+
 def test_convex_upsample_of_constant_flow_is_scaled_constant():
     g = torch.Generator().manual_seed(2)
     flow = torch.full((1, 1, 5, 6), -1.5)

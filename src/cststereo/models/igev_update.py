@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cststereo.models.update import ConvGRU, interp, pool2x
+from cststereo.models.update import ConvGRU, conv3x3_to_one, interp, pool2x
 
 
 class MotionEncoder(nn.Module):
@@ -40,7 +40,7 @@ class DispHead(nn.Module):
         self.conv2 = nn.Conv2d(hidden_dim, 1, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv2(F.relu(self.conv1(x)))
+        return conv3x3_to_one(F.relu(self.conv1(x)), self.conv2.weight, self.conv2.bias)
 
 
 class _UpdateBase(nn.Module):

@@ -23,6 +23,29 @@ def interp(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, like.shape[2:], mode="bilinear", align_corners=True)
 
 
+def conv3x3_to_one(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``F.conv2d(x, weight, bias, padding=1)`` for a 3x3 convolution with ONE output channel.
+
+    x: B,C,H,W; weight: 1,C,3,3; bias: (1,) or None -> B,1,H,W. Computed as a 1x1 convolution to
+    the 9 taps (B,9,H,W) and the sum of the 9 tap maps, each shifted by its offset over zero
+    padding: the same sum in another order (float rounding apart), but oneDNN runs a convolution
+    to one channel at a few per cent of its rate, so this is 2-4x faster on CPU forward and
+    1.3-2x with the backward (docs/speed.md). Differentiable in x, weight and bias.
+    """
+    if weight.shape[0] != 1 or tuple(weight.shape[2:]) != (3, 3):
+        raise ValueError(f"conv3x3_to_one: weight must be 1,C,3,3, got {tuple(weight.shape)}")
+    height, width = x.shape[-2:]
+    taps = F.conv2d(x, weight[0].permute(1, 2, 0).reshape(9, -1, 1, 1))  # tap k = 3i + j
+    taps = F.pad(taps, (1, 1, 1, 1))
+    out = taps[:, 4:5, 1:1 + height, 1:1 + width]  # the centre tap, unshifted
+    if bias is not None:
+        out = out + bias.view(1, 1, 1, 1)
+    for k in (0, 1, 2, 3, 5, 6, 7, 8):
+        i, j = divmod(k, 3)
+        out = out + taps[:, k:k + 1, i:i + height, j:j + width]
+    return out
+
+
 class ConvGRU(nn.Module):
     """Convolutional GRU with context biases cz, cr, cq: h' = (1-z) h + z q.
 
@@ -77,7 +100,7 @@ class FlowHead(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # B,Ch,h,w -> B,1,h,w
         y = F.relu(self.conv1(x))
-        return F.conv2d(y, self.conv2.weight[:1], self.conv2.bias[:1], padding=1)
+        return conv3x3_to_one(y, self.conv2.weight[:1], self.conv2.bias[:1])
 
 
 class BasicMultiUpdateBlock(nn.Module):
