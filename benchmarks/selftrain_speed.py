@@ -9,6 +9,8 @@ teacher on the student's crops instead (``teacher_input="crop"``, the paper's Al
 where no cache is possible. ``--compile-teacher`` adds that row again with the teacher compiled
 (``compile_teacher=True``: torch.compile, one graph per teacher scale; its first-call compile time
 is printed and not timed); the crops' sizes never change, so the compile is paid once.
+``--teacher-iters N`` and ``--teacher-max-pixels N`` run every teacher with those options
+(``filters.iters``, ``teacher_max_pixels`` for the full-image teacher); both change the labels.
 
     python benchmarks/selftrain_speed.py --threads 2 --reps 6
 Targets: CST / supervised <= 2.5 with the cache off, <= 1.3 with it on (<= 64 images, issue 4),
@@ -50,11 +52,13 @@ def timed_step(fn, step: int, opt) -> float:
 
 
 def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[int, int], images: int,
-                ema_every: int, variants=("cst_cache_off", "cst_cache_on", "cst_crop_teacher"), filters=None):
+                ema_every: int, variants=("cst_cache_off", "cst_cache_on", "cst_crop_teacher"), filters=None,
+                teacher_max_pixels: int = 0):
     """(step functions by name, the optimizer, the unlabelled set) sharing one student model.
 
     Names: supervised, cst_cache_off, cst_cache_on, cst_crop_teacher (``variants`` picks the CST
-    ones); ``filters``: the teacher's FilterConfig (default: the package default).
+    ones); ``filters``: the teacher's FilterConfig (default: the package default);
+    ``teacher_max_pixels``: the full-image teacher's bound (``SelfTrainConfig.teacher_max_pixels``).
     """
     from cststereo.data.synthetic import SyntheticStereo
     from cststereo.engine.batches import StepBatches
@@ -78,7 +82,8 @@ def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[
     fns = {"supervised": supervised_step_fn(model, sup_iter, tcfg, torch.device("cpu"))}
     teacher = EMATeacher(model, decay=0.99, every=ema_every)
     pool = StepBatches([unlabelled], [1.0], batch_size=batch, transform=None, seed=0, total_steps=steps)
-    kinds = {"cst_cache_off": dict(cache=False), "cst_cache_on": dict(cache=True),
+    bound = dict(teacher_max_pixels=teacher_max_pixels)
+    kinds = {"cst_cache_off": dict(cache=False, **bound), "cst_cache_on": dict(cache=True, **bound),
              "cst_crop_teacher": dict(teacher_input="crop"),
              "cst_crop_teacher_compiled": dict(teacher_input="crop", compile_teacher=True)}
     for name in variants:
@@ -102,6 +107,9 @@ def main() -> None:
                     help="also time the crop-teacher step with the teacher torch.compile'd (compile_teacher=True)")
     ap.add_argument("--teacher-iters", type=int, default=None,
                     help="filters.iters of the teacher (an option that changes the labels; default: eval_iters)")
+    ap.add_argument("--teacher-max-pixels", type=int, default=0,
+                    help="teacher_max_pixels of the full-image teacher (an option that changes the labels; "
+                         "default 0: no bound)")
     add_clock_argument(ap)
     args = ap.parse_args()
     set_clock(args.clock)
@@ -113,7 +121,8 @@ def main() -> None:
     variants = ("cst_cache_off", "cst_cache_on", "cst_crop_teacher")
     variants += ("cst_crop_teacher_compiled",) if args.compile_teacher else ()
     fns, opt, unlabelled = build_steps(args.model, args.batch, crop, size, args.images, args.ema_every,
-                                       variants=variants, filters=FilterConfig(iters=args.teacher_iters))
+                                       variants=variants, filters=FilterConfig(iters=args.teacher_iters),
+                                       teacher_max_pixels=args.teacher_max_pixels)
 
     def one(fn, step):
         return timed_step(fn, step, opt)
@@ -151,7 +160,8 @@ def main() -> None:
     on = fns["cst_cache_on"].labeller
     print(f"model {args.model}, batch {args.batch}, crop {crop[0]}x{crop[1]}, unlabelled {args.images} images of "
           f"{size[0]}x{size[1]}, K={args.ema_every}, threads {args.threads}, {args.reps} interleaved reps, "
-          f"teacher iters {args.teacher_iters or 'eval_iters'}, clock {args.clock}")
+          f"teacher iters {args.teacher_iters or 'eval_iters'}, full-image teacher bound "
+          f"{args.teacher_max_pixels or 'none'} px, clock {args.clock}")
     for k, v in med.items():
         print(f"  {k:16s} median {v:.3f} s/step  (min {min(times[k]):.3f})")
     print(f"  ratio cst(cache off) / supervised = {med['cst_cache_off'] / med['supervised']:.2f}  (target <= 2.5)")
