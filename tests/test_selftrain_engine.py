@@ -49,6 +49,48 @@ def test_cache_gives_the_same_losses(init_ckpt):
     assert lab_on.misses < lab_off.misses
 
 
+def test_batched_teacher_passes_give_the_per_image_losses(init_ckpt, monkeypatch):
+    """teacher_batch_pixels: a step's cache misses of one size run as one batched teacher pass
+    (PseudoLabeller.prefetch); the losses of one pass per image (the default), up to the rounding of
+    batch-size-dependent convolution kernels, with the cache off and on."""
+    import cststereo.engine.selftrain as st
+
+    real_pass, batches = st.teacher_pass, []
+    monkeypatch.setattr(st, "teacher_pass", lambda m, l, r, c: batches.append(l.shape[0]) or real_pass(m, l, r, c))
+    for cache in (False, True):
+        batches.clear()
+        single, lab1 = _losses(init_ckpt, cache=cache, steps=4)
+        assert set(batches) == {1}  # the default: one pass per image
+        n_single = len(batches)
+        batches.clear()
+        batched, lab = _losses(init_ckpt, cache=cache, steps=4, teacher_batch_pixels=1 << 19)
+        assert max(batches) == 2 and len(batches) < n_single and lab._pending == {}  # batched, all used
+        assert (lab.hits, lab.misses) == (lab1.hits, lab1.misses)
+        np.testing.assert_allclose(batched, single, rtol=2e-4, atol=1e-7)
+    from cststereo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="teacher_batch_pixels"):
+        _cfg(init_ckpt, teacher_batch_pixels=-1)
+
+
+def test_batched_bounded_teacher_maps_equal_the_per_image_ones(init_ckpt):
+    """teacher_maps of a batch (with the teacher_max_pixels shrink and the maps enlarged back)
+    equals the per-image calls."""
+    from cststereo.engine.selftrain import PseudoLabeller
+
+    lab = PseudoLabeller(EMATeacher(load_checkpoint(init_ckpt)), FilterConfig(iters=3), torch.device("cpu"),
+                         max_pixels=4200)
+    ds = DatasetSpec("synthetic", {"preset": "target_weak", "n": 2, "size": [64, 96], "seed": 3}).build(labels=False)
+    left, right = torch.stack([ds[0].left, ds[1].left]), torch.stack([ds[0].right, ds[1].right])
+    both = lab.teacher_maps(left, right)
+    assert both["disp"].shape == (2, 1, 64, 96) and float(both["disp"].mean()) > 1.0
+    for b in range(2):
+        one = lab.teacher_maps(left[b], right[b])
+        assert set(one) == set(both)
+        for k in one:
+            torch.testing.assert_close(both[k][b], one[k], rtol=1e-4, atol=1e-4)  # measured: 3e-5 px
+
+
 def test_compiled_teacher_gives_the_eager_losses(init_ckpt, monkeypatch):
     """compile_teacher=True: the teacher passes go through torch.compile's wrapper (dynamic=False),
     the upsampling shortcut still applies through it, and the losses match the eager teacher's,
@@ -188,7 +230,7 @@ def test_crop_teacher_mode_and_mixed_labelled_batches(init_ckpt, monkeypatch):
     assert 0.0 <= logs["mean_w_soft"] <= 1.0
     # the labelled sample's target is its GT and its weight 1 wherever GT exists; the unlabelled
     # one's the crop teacher's pseudo-label and weight (the crop is the whole 48x80 image)
-    parts = [fn._one(k, d, i, pool, step_generator(cfg.seed, 0, salt=b + 1))
+    parts = [fn._one(k, d, i, fn._load(k, d, i, pool), step_generator(cfg.seed, 0, salt=b + 1))
              for b, (k, d, i, pool) in enumerate(fn._items(0))]
     assert [p[2] is not None for p in parts] == [False, True]
     gt, valid = parts[1][2], parts[1][3]

@@ -15,6 +15,8 @@ Every ablation of the paper is a config value (use --set):
   filters.scales=[1.5,1,0.75]        cache=true|false   teacher_input=full|crop
   teacher_max_pixels=N (full-image teacher on images shrunk to at most N pixels; 0: off; coarser
   labels, a bounded cost per cache refill whatever the images' size, docs/method.md)
+  teacher_batch_pixels=N (a step's full-image teacher passes of one image size batched, up to N
+  pixels per pass; 0: off; faster for small images on CPU, labels changed only by rounding)
   cheaper teacher (options that change the labels, docs/method.md): filters.iters=8
   (fewer teacher iterations), filters.ipcf_res=low (IPCF from the low-resolution iterations);
   one that changes them only by rounding: compile_teacher=true (torch.compile, minutes of

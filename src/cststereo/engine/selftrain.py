@@ -88,6 +88,12 @@ class SelfTrainConfig(OptimConfig):
     # back (disparity scaled by the width ratio), so a cache refill costs at most one pass of
     # this size whatever the user's image size; an option that changes the labels (coarser)
     teacher_max_pixels: int = 0
+    # teacher_input="full": run a step's cache misses of one image size as one batched teacher pass
+    # of at most this many working pixels (0: one pass per image). A speed option for small images
+    # on CPU (batch-1 passes use the cores poorly; docs/speed.md); the labels change only by the
+    # rounding of batch-size-dependent convolution kernels (up to ~3e-5 px, tested); the memory
+    # of a pass grows with its batch
+    teacher_batch_pixels: int = 0
     # torch.compile the teacher's forward (an opt-in speed option: same labels up to floating-point
     # noise; one graph per input size and teacher scale, each compiled once, minutes on a CPU, so it
     # pays with the teacher on the crops, whose sizes never change; docs/speed.md)
@@ -167,6 +173,9 @@ class SelfTrainConfig(OptimConfig):
                               f"or a positive multiple of 32; got {vmd!r}")
         if self.teacher_max_pixels < 0:
             raise ConfigError(f"teacher_max_pixels must be >= 0 (0: no bound), got {self.teacher_max_pixels}")
+        if self.teacher_batch_pixels < 0:
+            raise ConfigError(f"teacher_batch_pixels must be >= 0 (0: one teacher pass per image), "
+                              f"got {self.teacher_batch_pixels}")
         if 0 < self.teacher_max_pixels < 64 * 64:
             raise ConfigError(f"teacher_max_pixels={self.teacher_max_pixels} would shrink every image "
                               "below 64x64 px for the teacher; give at least 4096, or 0 for no bound")
@@ -189,9 +198,10 @@ class PseudoLabeller:
 
     def __init__(self, teacher: EMATeacher, cfg: FilterConfig, device: torch.device, cache: bool = True,
                  anchor: str = "none", anchor_weight: float = 1.0, compile: bool = False,
-                 max_pixels: int = 0, anchor_uniqueness: int = 10):
+                 max_pixels: int = 0, anchor_uniqueness: int = 10, batch_pixels: int = 0):
         self.teacher = teacher
         self.max_pixels = int(max_pixels)  # 0: the teacher sees every image at its own size
+        self.batch_pixels = int(batch_pixels)  # 0: prefetch does nothing (one pass per image)
         # what the teacher passes call: the EMA module itself or its compiled wrapper (which reads
         # the same parameters, so EMA updates in place reach it)
         self.model = torch.compile(teacher.module, dynamic=False) if compile else teacher.module
@@ -201,6 +211,7 @@ class PseudoLabeller:
         self.anchor, self.anchor_weight = anchor, float(anchor_weight)
         self.anchor_uniqueness = int(anchor_uniqueness)
         self._cache: dict[tuple, dict[str, torch.Tensor]] = {}
+        self._pending: dict[tuple, dict[str, torch.Tensor]] = {}  # prefetched, used by the next call
         self._anchors: dict[tuple, torch.Tensor] = {}  # per image, whatever the teacher's version
         # the anchors' search ranges come from the START model (the teacher as it is now, before a
         # resumed run loads its state), so that they do not depend on when an image is first drawn
@@ -211,33 +222,70 @@ class PseudoLabeller:
 
     def __call__(self, key: tuple, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
         """left/right: 3,H,W; returns 1,H,W maps (disp, weight, w_rc, w_ic, w_soft)."""
-        if self.teacher.version != self._version:  # the teacher moved: every cached label is stale
-            self._cache.clear()
-            self._version = self.teacher.version
-        full_key = (*key, tuple(left.shape[-2:]), self._version)  # the size: see anchor_for
+        full_key = self._full_key(key, left)
         if self.cache_enabled and full_key in self._cache:
             self.hits += 1
             maps = self._cache[full_key]
         else:
             self.misses += 1
-            maps = self.teacher_maps(left, right)
+            maps = self._pending.pop(full_key, None)
+            if maps is None:
+                maps = self.teacher_maps(left, right)
             if self.cache_enabled:
                 self._cache[full_key] = maps
         if self.anchor == "none":
             return maps
         return with_anchor(maps, self.anchor_for(key, left, right, maps["disp"]), self.anchor_weight)
 
+    def _full_key(self, key: tuple, left: torch.Tensor) -> tuple:
+        if self.teacher.version != self._version:  # the teacher moved: every cached label is stale
+            self._cache.clear()
+            self._pending.clear()
+            self._version = self.teacher.version
+        return (*key, tuple(left.shape[-2:]), self._version)  # the size: see anchor_for
+
+    def prefetch(self, requests: list[tuple[tuple, torch.Tensor, torch.Tensor]]) -> None:
+        """Compute the maps of the requests ``(key, left, right)`` that would miss the cache in
+        batched teacher passes, pairs of one size together (at most ``batch_pixels`` working
+        pixels per pass; 0: nothing is done); the next call for each key uses them. Every
+        per-image computation of a teacher pass is independent of the batch, so these are the
+        maps of one pass per pair up to the rounding of the convolution kernels, which differs
+        with the batch size (tested)."""
+        if not self.batch_pixels:
+            return
+        groups: dict[tuple[int, int], list[tuple[tuple, torch.Tensor, torch.Tensor]]] = {}
+        for key, left, right in requests:
+            full_key = self._full_key(key, left)
+            if (self.cache_enabled and full_key in self._cache) or full_key in self._pending:
+                continue
+            if any(k == full_key for k, _, _ in groups.get(tuple(left.shape[-2:]), [])):
+                continue  # the same image twice in one step: one pass
+            groups.setdefault(tuple(left.shape[-2:]), []).append((full_key, left, right))
+        for (h, w), members in groups.items():
+            per_pass = max(1, self.batch_pixels // max(1, math.prod(bounded_size(h, w, self.max_pixels))))
+            for start in range(0, len(members), per_pass):
+                chunk = members[start:start + per_pass]
+                if len(chunk) == 1:
+                    continue  # a lone pair gains nothing: the call computes it
+                maps = self.teacher_maps(torch.stack([m[1] for m in chunk]), torch.stack([m[2] for m in chunk]))
+                for b, (full_key, _, _) in enumerate(chunk):
+                    self._pending[full_key] = {k: v[b] for k, v in maps.items()}
+
     def teacher_maps(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
         """One teacher pass on a full pair (3,H,W), shrunk first to at most ``max_pixels``; the
-        1,H,W maps at the pair's own size."""
-        l, r = left[None].to(self.device), right[None].to(self.device)
+        1,H,W maps at the pair's own size. A batch (B,3,H,W) gives B,1,H,W maps."""
+        single = left.dim() == 3
+        l, r = (left[None], right[None]) if single else (left, right)
+        l, r = l.to(self.device), r.to(self.device)
         full = tuple(left.shape[-2:])
         size = bounded_size(*full, self.max_pixels)
         if size != full:
             l, r = resize_image(l.float(), size), resize_image(r.float(), size)
         out = teacher_pass(self.model, l, r, self.cfg)
-        maps = {k: getattr(out, k)[0].detach() for k in MAPS if getattr(out, k, None) is not None}
-        return maps if size == full else enlarge_maps(maps, full)
+        maps = {k: getattr(out, k).detach() for k in MAPS if getattr(out, k, None) is not None}
+        if size != full:
+            maps = enlarge_maps(maps, full)
+        return {k: v[0] for k, v in maps.items()} if single else maps
 
     def anchor_for(self, key: tuple, left: torch.Tensor, right: torch.Tensor,
                    teacher_disp: torch.Tensor | None = None) -> torch.Tensor:
@@ -266,16 +314,18 @@ def bounded_size(height: int, width: int, max_pixels: int) -> tuple[int, int]:
 
 
 def enlarge_maps(maps: dict[str, torch.Tensor], size: tuple[int, int]) -> dict[str, torch.Tensor]:
-    """Teacher maps (1,h,w each) bilinearly resized to ``size``; the disparity is multiplied by the
-    width ratio (it is measured in the image's pixels), weights below WEIGHT_FLOOR set to 0."""
+    """Teacher maps (1,h,w or B,1,h,w each) bilinearly resized to ``size``; the disparity is
+    multiplied by the width ratio (it is measured in the image's pixels), weights below
+    WEIGHT_FLOOR set to 0."""
     out = {}
     for k, v in maps.items():
+        x = v[None] if v.dim() == 3 else v
         if k == "disp":
-            big = resize_disparity(v[None], *size)[0]
+            big = resize_disparity(x, *size)
         else:
-            big = F.interpolate(v[None].float(), size=size, mode="bilinear", align_corners=False)[0]
+            big = F.interpolate(x.float(), size=size, mode="bilinear", align_corners=False)
             big = big.masked_fill(big < WEIGHT_FLOOR, 0.0)
-        out[k] = big.to(v.dtype)
+        out[k] = (big[0] if v.dim() == 3 else big).to(v.dtype)
     return out
 
 
@@ -364,7 +414,8 @@ class SelfTrainStep:
         self.labeller = PseudoLabeller(teacher, cfg.filters, device, cache=cfg.cache, anchor=cfg.anchor,
                                        anchor_weight=cfg.anchor_weight, compile=cfg.compile_teacher,
                                        max_pixels=cfg.teacher_max_pixels,
-                                       anchor_uniqueness=cfg.anchor_uniqueness)
+                                       anchor_uniqueness=cfg.anchor_uniqueness,
+                                       batch_pixels=cfg.teacher_batch_pixels)
         self.iters = cfg.train_iters or unwrap(student).train_iters
         self.dist = dist
 
@@ -377,12 +428,15 @@ class SelfTrainStep:
             items += [("l", d, i, self.labelled) for d, i in self.labelled.indices(step)]
         return items
 
-    def _one(self, kind: str, d: int, i: int, pool: StepBatches, g: torch.Generator):
-        """Crop of one sample: (left, right, gt or None, valid or None, teacher maps or None)."""
+    def _load(self, kind: str, d: int, i: int, pool: StepBatches):
+        """Sample ``i`` of dataset ``d``, enlarged where it is smaller than the crop."""
         sample = pool.datasets[d][i]
         if kind == "u" and sample.disp is not None:
             raise InputError(f"unlabelled dataset {d} returned labels for {sample.name}: build it with labels=False")
-        sample = _cover_crop(sample, self.cfg.crop)
+        return _cover_crop(sample, self.cfg.crop)
+
+    def _one(self, kind: str, d: int, i: int, sample, g: torch.Generator):
+        """Crop of one loaded sample: (left, right, gt or None, valid or None, teacher maps or None)."""
         h, w = sample.size
         y, x = _crop_box(h, w, self.cfg.crop, g, sample.name or str(i))
         ch, cw = self.cfg.crop
@@ -410,7 +464,12 @@ class SelfTrainStep:
             freeze_batchnorm2d(unwrap(self.student))
         items = self._items(step)
         share = self.dist.share(len(items)) if self.dist.enabled else range(len(items))
-        parts = [self._one(*items[b], step_generator(self.cfg.seed, step, salt=b + 1)) for b in share]
+        samples = {b: self._load(*items[b]) for b in share}
+        if self.cfg.teacher_input == "full":  # teacher_batch_pixels: this step's misses of one size batched
+            self.labeller.prefetch([((items[b][0], items[b][1], items[b][2]), s.left, s.right)
+                                    for b, s in samples.items()])
+        parts = [self._one(*items[b][:3], samples[b], step_generator(self.cfg.seed, step, salt=b + 1))
+                 for b in share]
         left = torch.stack([p[0] for p in parts]).to(self.device)  # B,3,h,w
         right = torch.stack([p[1] for p in parts]).to(self.device)
         if self.cfg.teacher_input == "full":
