@@ -11,6 +11,8 @@ where no cache is possible. ``--compile-teacher`` adds that row again with the t
 is printed and not timed); the crops' sizes never change, so the compile is paid once.
 ``--teacher-iters N`` and ``--teacher-max-pixels N`` run every teacher with those options
 (``filters.iters``, ``teacher_max_pixels`` for the full-image teacher); both change the labels.
+``--teacher-batch-pixels N`` batches a step's full-image teacher passes (``teacher_batch_pixels``;
+labels changed only by rounding).
 
     python benchmarks/selftrain_speed.py --threads 2 --reps 6
 Targets: CST / supervised <= 2.5 with the cache off, <= 1.3 with it on (<= 64 images, issue 4),
@@ -53,12 +55,13 @@ def timed_step(fn, step: int, opt) -> float:
 
 def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[int, int], images: int,
                 ema_every: int, variants=("cst_cache_off", "cst_cache_on", "cst_crop_teacher"), filters=None,
-                teacher_max_pixels: int = 0):
+                teacher_max_pixels: int = 0, teacher_batch_pixels: int = 0):
     """(step functions by name, the optimizer, the unlabelled set) sharing one student model.
 
     Names: supervised, cst_cache_off, cst_cache_on, cst_crop_teacher (``variants`` picks the CST
     ones); ``filters``: the teacher's FilterConfig (default: the package default);
-    ``teacher_max_pixels``: the full-image teacher's bound (``SelfTrainConfig.teacher_max_pixels``).
+    ``teacher_max_pixels`` / ``teacher_batch_pixels``: the full-image teacher's bound and batching
+    (the SelfTrainConfig fields of those names).
     """
     from cststereo.data.synthetic import SyntheticStereo
     from cststereo.engine.batches import StepBatches
@@ -82,7 +85,7 @@ def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[
     fns = {"supervised": supervised_step_fn(model, sup_iter, tcfg, torch.device("cpu"))}
     teacher = EMATeacher(model, decay=0.99, every=ema_every)
     pool = StepBatches([unlabelled], [1.0], batch_size=batch, transform=None, seed=0, total_steps=steps)
-    bound = dict(teacher_max_pixels=teacher_max_pixels)
+    bound = dict(teacher_max_pixels=teacher_max_pixels, teacher_batch_pixels=teacher_batch_pixels)
     kinds = {"cst_cache_off": dict(cache=False, **bound), "cst_cache_on": dict(cache=True, **bound),
              "cst_crop_teacher": dict(teacher_input="crop"),
              "cst_crop_teacher_compiled": dict(teacher_input="crop", compile_teacher=True)}
@@ -110,6 +113,9 @@ def main() -> None:
     ap.add_argument("--teacher-max-pixels", type=int, default=0,
                     help="teacher_max_pixels of the full-image teacher (an option that changes the labels; "
                          "default 0: no bound)")
+    ap.add_argument("--teacher-batch-pixels", type=int, default=0,
+                    help="teacher_batch_pixels of the full-image teacher (a step's passes of one size batched "
+                         "up to N pixels; default 0: one pass per image)")
     add_clock_argument(ap)
     args = ap.parse_args()
     set_clock(args.clock)
@@ -122,7 +128,8 @@ def main() -> None:
     variants += ("cst_crop_teacher_compiled",) if args.compile_teacher else ()
     fns, opt, unlabelled = build_steps(args.model, args.batch, crop, size, args.images, args.ema_every,
                                        variants=variants, filters=FilterConfig(iters=args.teacher_iters),
-                                       teacher_max_pixels=args.teacher_max_pixels)
+                                       teacher_max_pixels=args.teacher_max_pixels,
+                                       teacher_batch_pixels=args.teacher_batch_pixels)
 
     def one(fn, step):
         return timed_step(fn, step, opt)
@@ -161,7 +168,8 @@ def main() -> None:
     print(f"model {args.model}, batch {args.batch}, crop {crop[0]}x{crop[1]}, unlabelled {args.images} images of "
           f"{size[0]}x{size[1]}, K={args.ema_every}, threads {args.threads}, {args.reps} interleaved reps, "
           f"teacher iters {args.teacher_iters or 'eval_iters'}, full-image teacher bound "
-          f"{args.teacher_max_pixels or 'none'} px, clock {args.clock}")
+          f"{args.teacher_max_pixels or 'none'} px, batched up to {args.teacher_batch_pixels or 'no'} px, "
+          f"clock {args.clock}")
     for k, v in med.items():
         print(f"  {k:16s} median {v:.3f} s/step  (min {min(times[k]):.3f})")
     print(f"  ratio cst(cache off) / supervised = {med['cst_cache_off'] / med['supervised']:.2f}  (target <= 2.5)")
