@@ -254,12 +254,12 @@ class PseudoLabeller:
         if not self.batch_pixels:
             return
         groups: dict[tuple[int, int], list[tuple[tuple, torch.Tensor, torch.Tensor]]] = {}
+        seen: set[tuple] = set()  # the same image twice in one step: one pass
         for key, left, right in requests:
             full_key = self._full_key(key, left)
-            if (self.cache_enabled and full_key in self._cache) or full_key in self._pending:
+            if (self.cache_enabled and full_key in self._cache) or full_key in self._pending or full_key in seen:
                 continue
-            if any(k == full_key for k, _, _ in groups.get(tuple(left.shape[-2:]), [])):
-                continue  # the same image twice in one step: one pass
+            seen.add(full_key)
             groups.setdefault(tuple(left.shape[-2:]), []).append((full_key, left, right))
         for (h, w), members in groups.items():
             per_pass = max(1, self.batch_pixels // max(1, math.prod(bounded_size(h, w, self.max_pixels))))
@@ -466,8 +466,7 @@ class SelfTrainStep:
         share = self.dist.share(len(items)) if self.dist.enabled else range(len(items))
         samples = {b: self._load(*items[b]) for b in share}
         if self.cfg.teacher_input == "full":  # teacher_batch_pixels: this step's misses of one size batched
-            self.labeller.prefetch([((items[b][0], items[b][1], items[b][2]), s.left, s.right)
-                                    for b, s in samples.items()])
+            self.labeller.prefetch([(tuple(items[b][:3]), s.left, s.right) for b, s in samples.items()])
         parts = [self._one(*items[b][:3], samples[b], step_generator(self.cfg.seed, step, salt=b + 1))
                  for b in share]
         left = torch.stack([p[0] for p in parts]).to(self.device)  # B,3,h,w

@@ -58,7 +58,8 @@ def norm_(norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
     if isinstance(norm, InstanceNorm2d):
         # group norm (one group per channel) of a band of channels of one image at a time, copied
         # back: the layer's own kernel (var_mean + in-place ops was ~20x slower on CPU, docs/speed.md)
-        # with a work buffer of at most LEAN_CHUNK values; per-channel statistics make it exact.
+        # with a work buffer of at most LEAN_CHUNK values (one channel map where that is larger);
+        # per-channel statistics make the bands' result that of the whole map.
         b, c = x.shape[:2]
         if x.numel() <= LEAN_CHUNK:
             return x.copy_(F.group_norm(x, c, eps=norm.eps))
