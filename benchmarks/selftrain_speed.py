@@ -85,8 +85,8 @@ def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[
     fns = {"supervised": supervised_step_fn(model, sup_iter, tcfg, torch.device("cpu"))}
     teacher = EMATeacher(model, decay=0.99, every=ema_every)
     pool = StepBatches([unlabelled], [1.0], batch_size=batch, transform=None, seed=0, total_steps=steps)
-    bound = dict(teacher_max_pixels=teacher_max_pixels, teacher_batch_pixels=teacher_batch_pixels)
-    kinds = {"cst_cache_off": dict(cache=False, **bound), "cst_cache_on": dict(cache=True, **bound),
+    full_image = dict(teacher_max_pixels=teacher_max_pixels, teacher_batch_pixels=teacher_batch_pixels)
+    kinds = {"cst_cache_off": dict(cache=False, **full_image), "cst_cache_on": dict(cache=True, **full_image),
              "cst_crop_teacher": dict(teacher_input="crop"),
              "cst_crop_teacher_compiled": dict(teacher_input="crop", compile_teacher=True)}
     for name in variants:

@@ -53,10 +53,12 @@ def main() -> None:
     for t in args.targets.split(","):
         sets[t] = build_dataset("synthetic", preset=t, n=args.synth_n, size=[128, 256], seed=900)
     print(f"raft_stereo_tiny-synth teacher, scales 1.5/1/0.75, threads {args.threads}, commit {git_commit()}")
-    print(f"{'dataset':14s}{'option':32s}{'AUSE w_ic':>10s}{'AUSE w_soft':>12s}{'EPE P^O':>9s}{'s/image':>9s}")
     if args.bound:
         bounded_rows(model, sets, args.bound)
-    for name, ds in ({} if args.no_options else sets).items():
+    if args.no_options:
+        return
+    print(f"{'dataset':14s}{'option':32s}{'AUSE w_ic':>10s}{'AUSE w_soft':>12s}{'EPE P^O':>9s}{'s/image':>9s}")
+    for name, ds in sets.items():
         for label, over in OPTIONS.items():
             t0 = time.perf_counter()
             res = evaluate_confidence(model, ds, cfg=FilterConfig(**over), progress=False)
