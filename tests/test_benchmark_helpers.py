@@ -445,3 +445,39 @@ def test_real_adaptation_merge_is_a_command_that_refuses_bad_files(tmp_path, cap
     with pytest.raises(SystemExit):
         main("--seeds", "1")  # not merging: --root is needed
     assert "--root is required" in capsys.readouterr().err
+
+
+def test_conv_backends_records_each_call_and_counts_its_flops_like_torch():
+    """The recorder sees every F.conv2d of a forward + backward (nn.Conv2d and direct calls), with the
+    gradient mask the backward uses; its FLOPs (forward, weight and input gradients) match
+    torch.utils.flop_counter over the same step."""
+    from torch import nn
+    from torch.utils.flop_counter import FlopCounterMode
+
+    cb = _load("conv_backends")
+    torch.manual_seed(0)
+    first = nn.Conv2d(3, 8, 3, stride=2, padding=1)
+    w = torch.randn(5, 8, 3, 3, requires_grad=True)
+    last = nn.Conv2d(5, 4, 1, bias=False)
+    x = torch.randn(2, 3, 20, 30)
+
+    def step():
+        h = torch.relu(first(x))
+        h = torch.nn.functional.conv2d(h, w, None, 1, 2, 2)  # padding 2, dilation 2
+        h = last(h)
+        h = last(h[:, :, :, :5].repeat(1, 2, 1, 1)[:, :5])
+        h.square().mean().backward()
+
+    calls = cb.record_convolutions(step)
+    assert torch.nn.functional.conv2d.__name__ == "conv2d"  # restored
+    assert calls == {
+        ((2, 3, 20, 30), (8, 3, 3, 3), True, (2, 2), (1, 1), (1, 1), 1, False): 1,
+        ((2, 8, 10, 15), (5, 8, 3, 3), False, (1, 1), (2, 2), (2, 2), 1, True): 1,
+        ((2, 5, 10, 15), (4, 5, 1, 1), False, (1, 1), (0, 0), (1, 1), 1, True): 1,
+        ((2, 5, 10, 5), (4, 5, 1, 1), False, (1, 1), (0, 0), (1, 1), 1, True): 1,
+    }
+    assert cb.conv_flops(next(iter(calls))) == 2 * 2 * 8 * 3 * 9 * 10 * 15
+    with FlopCounterMode(display=False) as counter:
+        step()
+    ours = sum(n * cb.conv_flops(k) * (3 if k[-1] else 2) for k, n in calls.items())
+    assert ours == counter.get_total_flops()
