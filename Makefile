@@ -3,6 +3,9 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 THREADS ?= 2
+# make test runs the suite in JOBS pytest-xdist workers of one thread each: on 2 cores about 1.7x
+# faster than one process of 2 threads (most tests are small, and small ops use threads poorly)
+JOBS ?= $(THREADS)
 
 .PHONY: install test demo clean
 
@@ -17,7 +20,7 @@ $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 install: $(STAMP)
 
 test: $(STAMP)
-	OMP_NUM_THREADS=$(THREADS) $(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(JOBS)
 
 demo: $(STAMP)
 	OMP_NUM_THREADS=$(THREADS) $(BIN)/cststereo demo --out demo_out
