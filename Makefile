@@ -4,7 +4,8 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 THREADS ?= 2
 # make test runs the suite in JOBS pytest-xdist workers of one thread each: on 2 cores about 1.7x
-# faster than one process of 2 threads (most tests are small, and small ops use threads poorly)
+# faster than one process of 2 threads (most tests are small, and small ops use threads poorly);
+# loadgroup keeps the tests of one xdist_group (tests/conftest.py) on one worker
 JOBS ?= $(THREADS)
 
 .PHONY: install test demo clean
@@ -20,7 +21,7 @@ $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 install: $(STAMP)
 
 test: $(STAMP)
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(JOBS)
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(JOBS) --dist loadgroup
 
 demo: $(STAMP)
 	OMP_NUM_THREADS=$(THREADS) $(BIN)/cststereo demo --out demo_out

@@ -14,6 +14,14 @@ def init_ckpt(tmp_path_factory):
     return str(path)
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist with ``--dist loadgroup`` (``make test``) the tests that read the quick
+    demo's run go to one worker, so the demo runs once and not once per worker."""
+    for item in items:
+        if "quick_demo" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("quick_demo"))
+
+
 @pytest.fixture(scope="session")
 def quick_demo(tmp_path_factory):
     """The output folder of one ``cststereo demo --quick`` run end to end (about a minute): the
