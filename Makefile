@@ -3,9 +3,9 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 THREADS ?= 2
-# make test runs the suite in JOBS pytest-xdist workers of one thread each: on 2 cores about 1.7x
-# faster than one process of 2 threads (most tests are small, and small ops use threads poorly);
-# loadgroup keeps the tests of one xdist_group (tests/conftest.py) on one worker
+# make test runs the suite in JOBS pytest-xdist workers of one thread each: on 2 cores about 2x
+# faster than one process of 2 threads (336 against 686 s, README; most tests are small, and small
+# ops use threads poorly); loadgroup keeps the tests of one xdist_group (tests/conftest.py) on one worker
 JOBS ?= $(THREADS)
 
 .PHONY: install test demo clean

@@ -75,14 +75,17 @@ def conv_flops(key) -> int:
     return 2 * b * co * ci * kh * kw * ho * wo
 
 
-def median_time(fn, reps: int) -> float:
+def backward_flops(key) -> int:
+    """FLOPs of the call's backward: the weight gradient, and the input gradient where it is needed."""
+    return conv_flops(key) * (2 if key[-1] else 1)
+
+
+def warm_time(fn) -> float:
+    """Seconds of one call of ``fn`` after a warm-up call."""
     fn()
-    times = []
-    for _ in range(reps):
-        t0 = now()
-        fn()
-        times.append(now() - t0)
-    return statistics.median(times)
+    t0 = now()
+    fn()
+    return now() - t0
 
 
 def time_call(key, reps: int) -> dict[tuple[str, str], float]:
@@ -102,7 +105,7 @@ def time_call(key, reps: int) -> dict[tuple[str, str], float]:
         for direction, fn in (("forward", forward), ("backward", backward)):
             for name, enabled in BACKENDS.items():
                 with torch.backends.mkldnn.flags(enabled=enabled):
-                    times.setdefault((direction, name), []).append(median_time(fn, 1))
+                    times.setdefault((direction, name), []).append(warm_time(fn))
     return {k: statistics.median(v) for k, v in times.items()}
 
 
@@ -134,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     rows, totals = [], Counter()
     flops_step = 0
     for key, n in calls.items():
-        flops_step += n * conv_flops(key) * (3 if key[-1] else 2)  # forward, weight (+ input) gradient
+        flops_step += n * (conv_flops(key) + backward_flops(key))
         t = time_call(key, opts.reps)
         best = {d: min(t[d, b] for b in BACKENDS) for d in ("forward", "backward")}
         for (d, b), v in t.items():
@@ -146,12 +149,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{'input':>16} {'weight':>16} {'stride':>6} {'calls':>5} | forward ms onednn / native | "
           f"backward ms onednn / native | GFLOP/s onednn fwd / bwd")
     for _, key, n, t in rows[:opts.top]:
-        flops = conv_flops(key)
-        back_flops = flops * (2 if key[-1] else 1)
         print(f"{'x'.join(map(str, key[0])):>16} {'x'.join(map(str, key[1])):>16} {key[3][0]:>6} {n:>5} | "
               f"{t['forward', 'onednn'] * 1e3:8.2f} / {t['forward', 'native'] * 1e3:8.2f} | "
               f"{t['backward', 'onednn'] * 1e3:8.2f} / {t['backward', 'native'] * 1e3:8.2f} | "
-              f"{flops / t['forward', 'onednn'] / 1e9:6.1f} / {back_flops / t['backward', 'onednn'] / 1e9:6.1f}")
+              f"{conv_flops(key) / t['forward', 'onednn'] / 1e9:6.1f} / "
+              f"{backward_flops(key) / t['backward', 'onednn'] / 1e9:6.1f}")
     if len(rows) > opts.top:
         print(f"({len(rows) - opts.top} more shapes)")
     step_ms = {b: (totals["forward", b] + totals["backward", b]) * 1e3 for b in ("onednn", "native", "best")}
