@@ -68,8 +68,8 @@ def _forbid_label_reads(monkeypatch) -> None:
     def boom(*a, **k):
         raise AssertionError("a label file was opened with labels=False")
 
-    monkeypatch.setattr(datasets.io, "read_disparity", boom)
-    monkeypatch.setattr(datasets.io, "read_mask_png", boom)
+    monkeypatch.setattr(datasets.common.io, "read_disparity", boom)  # PairListDataset reads labels here
+    monkeypatch.setattr(datasets.common.io, "read_mask_png", boom)
 
 
 # ---------------------------------------------------------------------------------------------- SceneFlow
