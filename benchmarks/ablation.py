@@ -98,7 +98,7 @@ def main() -> None:
     test_spec = DatasetSpec("synthetic", {"preset": args.target, "n": 12, "size": size, "seed": 5000})
     moto = DatasetSpec("motorcycle", {"scale": 0.5})
     evals = {"synthetic_target": test_spec.build(), "motorcycle": moto.build()}
-    base = SelfTrainConfig(init=init, model=args.model, datasets=(DatasetSpec(moto.name, moto.kwargs, 0.5),
+    base = SelfTrainConfig.build(init=init, model=args.model, datasets=(DatasetSpec(moto.name, moto.kwargs, 0.5),
                                                 DatasetSpec(train_spec.name, train_spec.kwargs, 0.5)),
                            batch_size=4, crop=(96, 192), steps=args.steps, ema_every=DEFAULT_K,
                            save_every=args.steps, log_every=10, teacher_input=args.teacher_input)

@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     from cststereo.baselines import fill_holes, fuse_sgbm, sgbm_views
     from cststereo.data.registry import build_dataset
     from cststereo.engine.evaluate import predict
-    from cststereo.engine.selftrain import full_prediction
+    from cststereo.selftrain.labels import full_prediction
     from cststereo.models import load_checkpoint
 
     commit, t0 = git_commit(), time.time()

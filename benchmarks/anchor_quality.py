@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     from cststereo import metrics as M
     from cststereo.baselines import range_from_prediction, sgbm_views
     from cststereo.data.registry import build_dataset
-    from cststereo.engine.selftrain import full_prediction
+    from cststereo.selftrain.labels import full_prediction
     from cststereo.models import load_checkpoint
 
     t0 = time.time()

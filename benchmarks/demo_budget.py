@@ -17,7 +17,6 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -66,11 +65,11 @@ def main(argv=None) -> int:
             return {"epe": t["epe"], "bad2": t["bad2"]}
 
         base = demo.DemoConfig()
-        pre = score(base.checkpoint)
+        pre = score(demo.selftrain_config(base, [], "full", "none").init)
         print(f"pretrained  EPE {pre['epe']:.3f}  bad-2 {pre['bad2']:.2f}", flush=True)
         for steps in args.steps:
             for seed in range(args.seeds):
-                cfg = replace(base, steps=steps, seed=seed)
+                cfg = demo.demo_config({"steps": steps, "seed": seed})
                 _, unl, _ = demo.demo_datasets(cfg)
                 out = Path(args.work) / f"steps{steps}_seed{seed}"
                 torch.manual_seed(seed)

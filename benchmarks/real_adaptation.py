@@ -157,7 +157,7 @@ def run_selftrain(args, init: str, unl_split: str, seed: int, overrides: dict, o
     if overrides.get("oracle"):  # the unlabelled images' own labels, every sample of the batch
         overrides = {k: v for k, v in overrides.items() if k != "oracle"}
         labelled, n_lab, datasets, select = unls, args.batch_size, (), "last"
-    cfg = SelfTrainConfig(
+    cfg = SelfTrainConfig.build(
         init=init, datasets=datasets, labelled=labelled, labelled_per_batch=n_lab,
         val_dataset=val, val_every=args.check_every, select=select, select_images=args.select_images,
         val_scale=args.curve_infer_scale, select_every=args.check_every, batch_size=args.batch_size,

@@ -139,7 +139,7 @@ def main(argv=None) -> int:
         ema_every = args.ema_every if args.ema_every == "never" else int(args.ema_every)
         every = args.steps // args.checks
         curve = curve_config(args.root, every, args.curve_size, args.curve_infer_scale) if args.curve else {}
-        cfg = SelfTrainConfig(**{"init": args.init, "steps": args.steps, "ema_every": ema_every, "seed": args.seed,
+        cfg = SelfTrainConfig.build(**{"init": args.init, "steps": args.steps, "ema_every": ema_every, "seed": args.seed,
                                  "select": "unsupervised", "select_every": every, "save_every": every,
                                  **curve, **over})
         cfg = replace(cfg, overrides)

@@ -90,7 +90,7 @@ def build_steps(model_name: str, batch: int, crop: tuple[int, int], size: tuple[
              "cst_crop_teacher": dict(teacher_input="crop"),
              "cst_crop_teacher_compiled": dict(teacher_input="crop", compile_teacher=True)}
     for name in variants:
-        cfg = SelfTrainConfig(init="-", crop=crop, batch_size=batch, ema_every=ema_every,
+        cfg = SelfTrainConfig.build(init="-", crop=crop, batch_size=batch, ema_every=ema_every,
                               filters=filters or FilterConfig(), **kinds[name])
         fns[name] = SelfTrainStep(model, teacher, pool, None, cfg, torch.device("cpu"))
     return fns, opt, unlabelled

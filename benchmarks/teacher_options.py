@@ -73,7 +73,7 @@ def bounded_rows(model, sets: dict, bound: int) -> None:
     import numpy as np
 
     from cststereo import metrics as M
-    from cststereo.engine.selftrain import PseudoLabeller
+    from cststereo.selftrain.labels import PseudoLabeller
     from cststereo.selftrain.ema import EMATeacher
     from cststereo.selftrain.teacher import FilterConfig
 

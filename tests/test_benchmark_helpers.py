@@ -240,7 +240,8 @@ def test_anchor_quality_scores_the_anchors_self_training_takes(tmp_path, init_ck
     from cststereo import metrics as M
     from cststereo.data.registry import build_dataset
     from cststereo.engine.demo import REAL_DEMO
-    from cststereo.engine.selftrain import EMATeacher, PseudoLabeller
+    from cststereo.selftrain.ema import EMATeacher
+    from cststereo.selftrain.labels import PseudoLabeller
     from cststereo.models import load_checkpoint
     from cststereo.selftrain.teacher import FilterConfig
 
@@ -348,7 +349,7 @@ def test_real_recipe_variants_are_valid_self_training_configs():
     variants = rr.variants("scenes")
     assert set(rr.OPT_IN) <= set(variants)
     for name, over in variants.items():
-        SelfTrainConfig(init="selective_igev_tiny-synth", **over)
+        SelfTrainConfig.build(init="selective_igev_tiny-synth", **over)
     wide = variants["anchored-wide"]
     assert [d.kwargs["scale"] for d in wide["datasets"]] == [1.0, 1.5] and wide["volume_max_disp"] == 192
 
@@ -359,10 +360,10 @@ def test_real_recipe_curve_is_logged_at_the_size_and_scale_asked_for():
     from cststereo.engine.selftrain import SelfTrainConfig
 
     rr = _load("real_recipe")
-    wide = SelfTrainConfig(init="selective_igev_tiny-synth", **rr.variants("scenes")["anchored-wide"],
+    wide = SelfTrainConfig.build(init="selective_igev_tiny-synth", **rr.variants("scenes")["anchored-wide"],
                            **rr.curve_config("scenes", 25, "stored", 1.5))
-    assert (wide.val_every, wide.val_scale) == (25, 1.5)
-    assert wide.val_dataset.kwargs == {"root": "scenes", "split": "train", "scale": 1.0}
+    assert (wide.data.val_every, wide.data.val_scale) == (25, 1.5)
+    assert wide.data.val_dataset.kwargs == {"root": "scenes", "split": "train", "scale": 1.0}
     half = rr.curve_config("scenes", 10)
     assert half["val_scale"] == 1.0 and half["val_dataset"].kwargs["scale"] == 0.5
 

@@ -50,7 +50,7 @@ def test_evaluate_fuse_sgbm_scores_the_hybrid(setup, capsys):
     here from the plain run's saved predictions and the views); SGBM is searched from the
     prediction, so it is the same hybrid as predict --fuse-sgbm."""
     from cststereo.baselines import fuse_sgbm
-    from cststereo.engine.selftrain import anchor_range
+    from cststereo.selftrain.anchors import anchor_range
     from cststereo.metrics import disparity_metrics
 
     root, ckpt = setup

@@ -122,7 +122,7 @@ def test_ema_every_beyond_steps_warns_and_device_in_config_is_checked(init_ckpt,
     capsys.readouterr()
     assert main(_selftrain(init_ckpt, tmp_path / "r", "--set", "ema_every=5")) == 0
     captured = capsys.readouterr()
-    assert "warning: ema_every=5 exceeds steps=2" in captured.err
+    assert "warning: teacher.ema_every=5 exceeds steps=2" in captured.err
     assert "the teacher never moved" in captured.out
     rc = main(_selftrain(init_ckpt, tmp_path / "s", "--set", "device=gpu"))
     err = capsys.readouterr().err
@@ -133,7 +133,7 @@ def test_recommendation_explains_the_choice(tmp_path):
     from cststereo.commands.selftrain import recommendation
     from cststereo.engine.selftrain import SelfTrainConfig
 
-    cfg = SelfTrainConfig(steps=100, ema_every=10, ema_decay=0.9)
+    cfg = SelfTrainConfig.build(steps=100, ema_every=10, ema_decay=0.9)
     line = recommendation(tmp_path, cfg)
     assert line.startswith(f"use: {tmp_path / 'student.safetensors'}") and "10 updates" in line
     (tmp_path / "best_student.safetensors").write_bytes(b"x")

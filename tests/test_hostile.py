@@ -362,8 +362,8 @@ def test_hostile_selftrain_skip_bad_is_kept_in_the_config(tmp_path, capsys):
                str(tmp_path / "run"), "--skip-bad", "--print-config"])
     assert rc == 0
     cfg = json.loads(capsys.readouterr().out)
-    assert cfg["datasets"][0]["kwargs"] == {"root": str(root), "skip_bad": True}
-    ds = build_dataset("folder", **cfg["datasets"][0]["kwargs"], labels=False)
+    assert cfg["data"]["datasets"][0]["kwargs"] == {"root": str(root), "skip_bad": True}
+    ds = build_dataset("folder", **cfg["data"]["datasets"][0]["kwargs"], labels=False)
     assert len(ds) == 2 and [name for name, _ in ds.skipped] == ["b"]
     assert [ds[i].name for i in range(len(ds))] == ["a", "c"]  # order kept, the bad one left out
     with pytest.raises(FileFormatError, match="b.png"):

@@ -148,7 +148,7 @@ def test_fuse_sgbm_writes_sgbm_where_it_checks_and_the_network_elsewhere(pairs, 
     import torch
 
     from cststereo.baselines import fuse_sgbm
-    from cststereo.engine.selftrain import anchor_range
+    from cststereo.selftrain.anchors import anchor_range
 
     assert _predict(pairs, pairs / "plain") == 0
     capsys.readouterr()

@@ -188,7 +188,7 @@ def test_selection_reads_no_label(init_ckpt, tmp_path, anchor):
         # with anchors: the same images at two scales too (two datasets, same names, own anchors)
         specs = (spec, DatasetSpec("folder", {"root": str(root), "split": "train", "scale": 0.3})) \
             if anchor == "sgbm" else (spec,)
-        cfg = SelfTrainConfig(init=init_ckpt, datasets=specs, batch_size=1, crop=crop, steps=4,
+        cfg = SelfTrainConfig.build(init=init_ckpt, datasets=specs, batch_size=1, crop=crop, steps=4,
                               train_iters=2, filters=FilterConfig(iters=3), ema_every=2, save_every=2,
                               select="unsupervised", select_images=2, select_every=2, log_every=1, seed=1,
                               **extra)
@@ -222,15 +222,15 @@ def test_select_modes(init_ckpt, tmp_path):
     syn = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [48, 80], "seed": 5})
     base = dict(init=init_ckpt, datasets=(syn,), batch_size=1, crop=(32, 64), steps=2, train_iters=2,
                 filters=FilterConfig(iters=3), ema_every=1, save_every=1, log_every=1)
-    with pytest.raises(ConfigError, match="select=val needs"):
-        SelfTrainConfig(**base, select="val")
-    cfg = SelfTrainConfig(**base, select="last")
+    with pytest.raises(ConfigError, match="selection.rule=val needs"):
+        SelfTrainConfig.build(**base, select="val")
+    cfg = SelfTrainConfig.build(**base, select="last")
     paths = selftrain(cfg, tmp_path / "last", progress=False, tensorboard=False)
     best = json.loads((tmp_path / "last" / "best_student.json").read_text())
     assert best["step"] == 2 and best["select"] == "last"
     a, b = load_checkpoint(paths["best_student"]), load_checkpoint(paths["student"])
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
-    cfg = SelfTrainConfig(**base, select="val", val_dataset=syn, val_every=1)
+    cfg = SelfTrainConfig.build(**base, select="val", val_dataset=syn, val_every=1)
     selftrain(cfg, tmp_path / "val", progress=False, tensorboard=False)
     log = [json.loads(x) for x in open(tmp_path / "val" / "log.jsonl")]
     val = {r["step"]: r["val_student_epe"] for r in log if "val_student_epe" in r}
@@ -251,8 +251,8 @@ def test_validation_at_an_inference_scale_and_a_frozen_teacher_scored_once(init_
                 filters=FilterConfig(iters=3), ema_every=ema_every, save_every=1, log_every=1,
                 val_dataset=syn, val_every=1, val_iters=3, strong_augment=False, lr=1e-3)
     with pytest.raises(ConfigError, match="val_scale"):
-        SelfTrainConfig(**base, val_scale=0)
-    paths = selftrain(SelfTrainConfig(**base, val_scale=1.5), tmp_path / "r", progress=False, tensorboard=False)
+        SelfTrainConfig.build(**base, val_scale=0)
+    paths = selftrain(SelfTrainConfig.build(**base, val_scale=1.5), tmp_path / "r", progress=False, tensorboard=False)
     log = [json.loads(x) for x in open(tmp_path / "r" / "log.jsonl")]
     checks = [r for r in log if "val_student_epe" in r]
     assert [r["step"] for r in checks] == [0, 1, 2]
@@ -290,16 +290,16 @@ def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better
     """stop_patience=2: the run stops at the second check in a row that does not beat the best
     score (scripted scores), keeps the best student, says so in the log, and a resume with
     stop_patience=0 trains on to the end."""
-    from cststereo.engine import selftrain as st
+    from cststereo.selftrain import selector as st
 
     scripted = iter([0.5, 0.4, 0.45, 0.41, 0.3, 0.2, 0.1])
 
     def fake_score(self, model, metrics):
         return {"select_score": next(scripted)}
 
-    monkeypatch.setattr(st._Selector, "score", fake_score)
+    monkeypatch.setattr(st.Selector, "score", fake_score)
     syn = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [48, 80], "seed": 5})
-    cfg = SelfTrainConfig(init=init_ckpt, datasets=(syn,), batch_size=1, crop=(32, 64), steps=12,
+    cfg = SelfTrainConfig.build(init=init_ckpt, datasets=(syn,), batch_size=1, crop=(32, 64), steps=12,
                           train_iters=2, filters=FilterConfig(iters=3), ema_every=1, save_every=2,
                           select_every=2, log_every=1, stop_patience=2)
     out = tmp_path / "run"
@@ -329,11 +329,11 @@ def test_label_free_stopping_ends_the_run_after_patience_checks_without_a_better
                "--set", "save_every=2", "--set", "stop_patience=2"])
     text = capsys.readouterr().out
     assert rc == 0
-    assert "stopped at step 6 of steps=12" in text and "--set stop_patience=0" in text
+    assert "stopped at step 6 of steps=12" in text and "--set selection.stop_patience=0" in text
     assert "the student of step 2" in text and "(6 updates" in text
-    with pytest.raises(ConfigError, match="select=last has no score"):
+    with pytest.raises(ConfigError, match="selection.rule=last has no score"):
         config.replace(cfg, {"select": "last"})
-    with pytest.raises(ConfigError, match="stop_patience must be >= 0"):
+    with pytest.raises(ConfigError, match="selection.stop_patience must be >= 0"):
         config.replace(cfg, {"stop_patience": -1})
 
 
@@ -342,7 +342,7 @@ def test_select_tolerance_keeps_the_later_of_near_equal_students(init_ckpt, tmp_
     student (the saved best_student is that step's student), the stopping patience still counts
     from the lowest score, select_tolerance=0 keeps the lowest; stopping_replay.py agrees."""
     from cststereo.cli import main
-    from cststereo.engine import selftrain as st
+    from cststereo.selftrain import selector as st
 
     scores = [0.5, 0.4, 0.403, 0.41, 0.45]
     scripted = iter([])
@@ -350,7 +350,7 @@ def test_select_tolerance_keeps_the_later_of_near_equal_students(init_ckpt, tmp_
     def fake_score(self, model, metrics):
         return {"select_score": next(scripted)}
 
-    monkeypatch.setattr(st._Selector, "score", fake_score)
+    monkeypatch.setattr(st.Selector, "score", fake_score)
     args = ["selftrain", "--init", init_ckpt, "--unlabelled", "synthetic", "--data", "preset=source",
             "--data", "n=2", "--data", "size=[48,80]", "--no-progress", "--set", "batch_size=1",
             "--set", "crop=[32,64]", "--set", "train_iters=2", "--set", "filters.iters=3",
@@ -369,7 +369,7 @@ def test_select_tolerance_keeps_the_later_of_near_equal_students(init_ckpt, tmp_
         assert best["value"] == 0.4 and best["min_step"] == 2
         kept[tol, patience] = (best["step"], [r["step"] for r in log if "select_score" in r])
         if tol:
-            assert "within select_tolerance=0.01 of the lowest, 0.4 at step 2" in text
+            assert "within selection.tolerance=0.01 of the lowest, 0.4 at step 2" in text
     assert kept[0.01, 0] == (4, [0, 2, 4, 6, 8])  # 0.403 <= 0.404; 0.41 and 0.45 are not
     assert kept[0.0, 0] == (2, [0, 2, 4, 6, 8])
     assert kept[0.01, 2] == (4, [0, 2, 4, 6])  # two checks after the lowest (step 2): stop at 6
@@ -377,11 +377,11 @@ def test_select_tolerance_keeps_the_later_of_near_equal_students(init_ckpt, tmp_
     points = [(s, v, 0.0) for s, v in zip(range(0, 9, 2), scores)]
     assert replay.replay(points, 0, 0.01) == (8, 4) and replay.replay(points, 0, 0.0) == (8, 2)
     assert replay.replay(points, 2, 0.01) == (6, 4)
-    with pytest.raises(ConfigError, match="select_tolerance is a fraction"):
-        SelfTrainConfig(select_tolerance=1.5)
+    with pytest.raises(ConfigError, match="selection.tolerance is a fraction"):
+        SelfTrainConfig.build(select_tolerance=1.5)
     # the default: 1 % with SGBM anchors (chosen on anchored train curves), the lowest score without
-    assert SelfTrainConfig().tolerance == 0.0 and SelfTrainConfig(anchor="sgbm").tolerance == 0.01
-    assert SelfTrainConfig(anchor="sgbm", select_tolerance=0.0).tolerance == 0.0
+    assert SelfTrainConfig().tolerance == 0.0 and SelfTrainConfig.build(anchor="sgbm").tolerance == 0.01
+    assert SelfTrainConfig.build(anchor="sgbm", select_tolerance=0.0).tolerance == 0.0
 
 
 # ---------------------------------------------------------------- real self-training from the CLI
@@ -401,7 +401,7 @@ def test_real_selftrain_cli_few_steps(init_ckpt, tmp_path, capsys):
     best = json.loads((out / "best_student.json").read_text())
     assert best["select"] == "unsupervised" and (out / "best_student.safetensors").exists()
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["datasets"][0]["kwargs"]["split"] == "train"
+    assert cfg["data"]["datasets"][0]["kwargs"]["split"] == "train"
 
 
 @needs_real
@@ -421,7 +421,7 @@ def test_real_preset_self_trains_with_anchors_at_two_scales(tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     meta = read_checkpoint_metadata(out / "best_student.safetensors")
     cfg = meta["extra"]["selftrain_config"]
-    assert [d["kwargs"]["scale"] for d in cfg["datasets"]] == [0.25, 0.125] and cfg["anchor"] == "sgbm"
+    assert [d["kwargs"]["scale"] for d in cfg["data"]["datasets"]] == [0.25, 0.125] and cfg["anchor"]["method"] == "sgbm"
     step = [r for r in map(json.loads, open(out / "log.jsonl")) if r.get("step") == 1 and "loss" in r]
     assert step and 0 < step[0]["anchor_frac"] <= 1
 

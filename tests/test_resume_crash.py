@@ -122,39 +122,52 @@ def test_corrupt_last_state_falls_back_to_previous_with_a_warning(tmp_path, refe
 
 
 def test_resume_of_a_run_saved_before_the_new_keys_is_accepted(tmp_path):
-    """config.json of runs saved before amp / max_nonfinite_in_a_row / compile_teacher /
-    select_tolerance / schedule_pad / freeze_bn / mask_out_of_view / anchor_uniqueness /
-    volume_max_disp existed still resumes
-    (select_tolerance and max_nonfinite_in_a_row with any value now, the others with their old
-    behaviour only)."""
+    """config.json of runs saved in the flat layout before amp / max_nonfinite_in_a_row /
+    compile_teacher / select_tolerance / schedule_pad / freeze_bn / mask_out_of_view /
+    anchor_uniqueness / volume_max_disp existed still resumes (select_tolerance and
+    max_nonfinite_in_a_row with any value now, the others with their old behaviour only)."""
     from cststereo.config import replace, to_dict
     from cststereo.engine.selftrain import SelfTrainConfig
+    from cststereo.engine.selftrain_config import FLAT_ALIASES
     from cststereo.engine.trainer import check_resume_config
     from cststereo.errors import ConfigError
 
-    cfg = to_dict(SelfTrainConfig(init="x"))
-    old = {k: v for k, v in cfg.items()
+    base = SelfTrainConfig.build(init="x")
+    cfg = to_dict(base)
+    flat = {k: v for k, v in cfg.items() if k not in ("data", "teacher", "anchor", "selection")}
+    flat["augment"] = {k: v for k, v in cfg["augment"].items() if k != "enabled"}
+    for key, dotted in FLAT_ALIASES.items():  # the layout before the config was grouped
+        group, sub = dotted.split(".")
+        flat[key] = cfg[group][sub]
+    old = {k: v for k, v in flat.items()
            if k not in ("amp", "max_nonfinite_in_a_row", "compile_teacher", "select_tolerance",
                         "schedule_pad", "freeze_bn", "mask_out_of_view", "anchor_uniqueness",
                         "volume_max_disp")}
     (tmp_path / "config.json").write_text(json.dumps(old))
-    assert check_resume_config(tmp_path, cfg) == old
-    assert check_resume_config(tmp_path, {**cfg, "max_nonfinite_in_a_row": 3}) == old  # may change
-    assert check_resume_config(tmp_path, {**cfg, "select_tolerance": 0.0}) == old
-    with pytest.raises(ConfigError, match=r"compile_teacher \('<absent>' saved, True now\)"):
-        check_resume_config(tmp_path, {**cfg, "compile_teacher": True})
+    up = SelfTrainConfig.upgrade_dict
+
+    def check(over):
+        return check_resume_config(tmp_path, to_dict(replace(base, over)), up)
+
+    assert check({}) == up(old)
+    assert check({"max_nonfinite_in_a_row": 3}) == up(old)  # may change
+    assert check({"select_tolerance": 0.0}) == up(old)
+    with pytest.raises(ConfigError, match=r"teacher.compile \(False saved, True now\)"):
+        check({"compile_teacher": True})
     with pytest.raises(ConfigError, match=r"schedule_pad \('<absent>' saved, 0 now\)"):
-        check_resume_config(tmp_path, {**cfg, "schedule_pad": 0})
+        check({"schedule_pad": 0})
     with pytest.raises(ConfigError, match=r"freeze_bn \('<absent>' saved, True now\)"):
-        check_resume_config(tmp_path, {**cfg, "freeze_bn": True})
+        check({"freeze_bn": True})
     with pytest.raises(ConfigError, match=r"mask_out_of_view \('<absent>' saved, True now\)"):
-        check_resume_config(tmp_path, {**cfg, "mask_out_of_view": True})
-    with pytest.raises(ConfigError, match=r"anchor_uniqueness \('<absent>' saved, 30 now\)"):
-        check_resume_config(tmp_path, {**cfg, "anchor_uniqueness": 30})
+        check({"mask_out_of_view": True})
+    with pytest.raises(ConfigError, match=r"anchor.uniqueness \(10 saved, 30 now\)"):
+        check({"anchor.uniqueness": 30})
     with pytest.raises(ConfigError, match=r"volume_max_disp \('<absent>' saved, 192 now\)"):
-        check_resume_config(tmp_path, {**cfg, "volume_max_disp": 192})
+        check({"volume_max_disp": 192})
     with pytest.raises(ConfigError, match=r"amp \('<absent>' saved, 'bf16' now\)"):
-        check_resume_config(tmp_path, to_dict(replace(SelfTrainConfig(init="x"), {"amp": "bf16"})))
+        check({"amp": "bf16"})
+    with pytest.raises(ConfigError, match=r"teacher.ema_every \(100 saved, 5 now\)"):
+        check({"ema_every": 5})
 
 
 def test_resume_alone_gives_a_key_the_saved_run_lacks_the_value_it_ran_with(tmp_path, monkeypatch):
@@ -167,7 +180,7 @@ def test_resume_alone_gives_a_key_the_saved_run_lacks_the_value_it_ran_with(tmp_
     from cststereo.engine.selftrain import SelfTrainConfig
     from cststereo.engine.trainer import check_resume_config
 
-    saved = {k: v for k, v in to_dict(SelfTrainConfig(init="x")).items() if k not in ("schedule_pad", "freeze_bn")}
+    saved = {k: v for k, v in to_dict(SelfTrainConfig.build(init="x")).items() if k not in ("schedule_pad", "freeze_bn")}
     (tmp_path / "config.json").write_text(json.dumps(saved))
     # pretend such runs ran with values other than today's defaults (100, False)
     monkeypatch.setitem(trainer.ADDED_KEYS, "schedule_pad", 7)

@@ -184,7 +184,7 @@ def test_selftrain_several_scales_make_one_dataset_each(tmp_path, capsys):
 
     cfg = resolved("--init", "x.safetensors", "--unlabelled", "folder", "--root", "pairs", "--data", "split=train",
                    "--scale", "0.5", "1")
-    assert [(d["name"], d["kwargs"], d["weight"]) for d in cfg["datasets"]] == [
+    assert [(d["name"], d["kwargs"], d["weight"]) for d in cfg["data"]["datasets"]] == [
         ("folder", {"split": "train", "root": "pairs", "scale": 0.5}, 1.0),
         ("folder", {"split": "train", "root": "pairs", "scale": 1.0}, 1.0)]
     # a config's datasets: one copy per scale, the dataset's weight shared (relative weights kept)
@@ -193,7 +193,7 @@ def test_selftrain_several_scales_make_one_dataset_each(tmp_path, capsys):
         {"name": "folder", "kwargs": {"root": "a"}, "weight": 2.0},
         {"name": "synthetic", "kwargs": {"preset": "target_weak", "n": 2}, "weight": 1.0}]}))
     cfg = resolved("--config", str(conf), "--scale", "0.5", "0.25")
-    assert [(d["name"], d["kwargs"].get("scale"), d["weight"]) for d in cfg["datasets"]] == [
+    assert [(d["name"], d["kwargs"].get("scale"), d["weight"]) for d in cfg["data"]["datasets"]] == [
         ("folder", 0.5, 1.0), ("folder", 0.25, 1.0), ("synthetic", None, 1.0)]
     # the same scale twice, or --data scale= that says otherwise, is refused
     for extra in (["--scale", "0.5", "0.5"], ["--scale", "0.5", "1", "--data", "scale=0.5"]):
@@ -210,9 +210,9 @@ def test_real_preset_is_the_measured_recipe_and_needs_images(tmp_path, capsys):
                  "--set", "steps=300", "--out", str(tmp_path / "r"), "--print-config"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     # the recipe of docs/anchors.md (tuned on the real `train` split), --set on top of it
-    assert (cfg["init"], cfg["anchor"], cfg["lr"], cfg["strong_augment"], cfg["freeze_bn"], cfg["ema_every"],
+    assert (cfg["init"], cfg["anchor"]["method"], cfg["lr"], cfg["augment"]["enabled"], cfg["freeze_bn"], cfg["teacher"]["ema_every"],
             cfg["steps"]) == ("selective_igev_tiny-synth", "sgbm", 3e-4, False, True, 20, 300)
-    assert [d["kwargs"]["scale"] for d in cfg["datasets"]] == [0.5, 1.0]
+    assert [d["kwargs"]["scale"] for d in cfg["data"]["datasets"]] == [0.5, 1.0]
 
 
 def test_real_wide_preset_is_the_measured_wide_recipe(tmp_path, capsys):
@@ -220,7 +220,7 @@ def test_real_wide_preset_is_the_measured_wide_recipe(tmp_path, capsys):
     frozen teacher and 400 steps (docs/anchors.md, chosen on the real `train` split), from the
     shipped Selective-IGEV whose 192 px volume holds the 1.5x views' disparities."""
     from cststereo.config import to_dict
-    from cststereo.engine.selftrain import get_preset
+    from cststereo.engine.recipes import get_preset
 
     assert main(["selftrain", "--preset", "real-wide", "--out", str(tmp_path / "r"), "--print-config"]) == 1
     assert "names no images to self-train on: give --unlabelled" in capsys.readouterr().err
@@ -228,8 +228,8 @@ def test_real_wide_preset_is_the_measured_wide_recipe(tmp_path, capsys):
                  "--out", str(tmp_path / "r"), "--print-config"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     real = to_dict(get_preset("real"))  # JSON types, like the printed config
-    for key in ("init", "anchor", "lr", "strong_augment", "freeze_bn", "batch_size"):
+    for key in ("init", "anchor", "lr", "augment", "freeze_bn", "batch_size"):
         assert cfg[key] == real[key], key
-    assert (cfg["crop"], cfg["ema_every"], cfg["steps"], cfg["select_every"]) == ([128, 256], "never", 400, 50)
-    assert [d["kwargs"]["scale"] for d in cfg["datasets"]] == [1.0, 1.5]
+    assert (cfg["crop"], cfg["teacher"]["ema_every"], cfg["steps"], cfg["selection"]["every"]) == ([128, 256], "never", 400, 50)
+    assert [d["kwargs"]["scale"] for d in cfg["data"]["datasets"]] == [1.0, 1.5]
     assert load_checkpoint(cfg["init"]).max_disp >= 1.5 * 77  # the real scenes' largest disparity at 1.5x

@@ -16,7 +16,7 @@ SYN = DatasetSpec("synthetic", {"preset": "target_weak", "n": 3, "size": [48, 80
 
 
 def _cfg(init, **kw):
-    base = SelfTrainConfig(init=init, datasets=(SYN,), batch_size=2, crop=(32, 64), steps=4,
+    base = SelfTrainConfig.build(init=init, datasets=(SYN,), batch_size=2, crop=(32, 64), steps=4,
                            train_iters=2, filters=FilterConfig(iters=3), ema_every=2,
                            save_every=2, log_every=1)
     return replace(base, kw) if kw else base
@@ -26,7 +26,7 @@ def _losses(init, cache, steps=5, ema_every=2, **kw):
     torch.manual_seed(0)
     cfg = _cfg(init, cache=cache, ema_every=ema_every, **kw)
     student = load_checkpoint(init)
-    teacher = EMATeacher(student, decay=0.5, every=cfg.ema_every)
+    teacher = EMATeacher(student, decay=0.5, every=cfg.teacher.ema_every)
     pool = StepBatches([SYN.build(labels=False)], [1.0], batch_size=2, transform=None, seed=1, total_steps=steps)
     fn = SelfTrainStep(student, teacher, pool, None, cfg, torch.device("cpu"))
     opt = torch.optim.SGD(student.parameters(), lr=1e-3)
@@ -53,7 +53,7 @@ def test_batched_teacher_passes_give_the_per_image_losses(init_ckpt, monkeypatch
     """teacher_batch_pixels: a step's cache misses of one size run as one batched teacher pass
     (PseudoLabeller.prefetch); the losses of one pass per image (the default), up to the rounding of
     batch-size-dependent convolution kernels, with the cache off and on."""
-    import cststereo.engine.selftrain as st
+    import cststereo.selftrain.labels as st
 
     real_pass, batches = st.teacher_pass, []
     monkeypatch.setattr(st, "teacher_pass", lambda m, l, r, c: batches.append(l.shape[0]) or real_pass(m, l, r, c))
@@ -69,14 +69,14 @@ def test_batched_teacher_passes_give_the_per_image_losses(init_ckpt, monkeypatch
         np.testing.assert_allclose(batched, single, rtol=2e-4, atol=1e-7)
     from cststereo.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="teacher_batch_pixels"):
+    with pytest.raises(ConfigError, match="teacher.batch_pixels"):
         _cfg(init_ckpt, teacher_batch_pixels=-1)
 
 
 def test_batched_bounded_teacher_maps_equal_the_per_image_ones(init_ckpt):
     """teacher_maps of a batch (with the teacher_max_pixels shrink and the maps enlarged back)
     equals the per-image calls."""
-    from cststereo.engine.selftrain import PseudoLabeller
+    from cststereo.selftrain.labels import PseudoLabeller
 
     lab = PseudoLabeller(EMATeacher(load_checkpoint(init_ckpt)), FilterConfig(iters=3), torch.device("cpu"),
                          max_pixels=4200)
@@ -123,7 +123,7 @@ def test_compiled_teacher_gives_the_eager_losses(init_ckpt, monkeypatch):
 def test_frozen_teacher_never_changes_and_gets_no_grad(init_ckpt):
     cfg = _cfg(init_ckpt, ema_every="never")
     student = load_checkpoint(init_ckpt)
-    teacher = EMATeacher(student, decay=0.99, every=cfg.ema_every)
+    teacher = EMATeacher(student, decay=0.99, every=cfg.teacher.ema_every)
     before = {k: v.clone() for k, v in teacher.module.state_dict().items()}
     pool = StepBatches([SYN.build(labels=False)], [1.0], batch_size=2, transform=None, seed=1, total_steps=3)
     fn = SelfTrainStep(student, teacher, pool, None, cfg, torch.device("cpu"))
@@ -197,7 +197,7 @@ def test_selftrain_cli_few_steps(init_ckpt, tmp_path, capsys):
     rows = [json.loads(x) for x in open(tmp_path / "cli" / "log.jsonl")]
     assert rows[-1]["step"] == 2 and rows[-1]["cache_misses"] >= 1
     saved = json.loads((tmp_path / "cli" / "config.json").read_text())
-    assert saved["filters"]["mode"] == "hard" and saved["ema_every"] == 1
+    assert saved["filters"]["mode"] == "hard" and saved["teacher"]["ema_every"] == 1
 
 
 def test_bad_config_is_a_clear_error(init_ckpt, tmp_path, capsys):
@@ -217,7 +217,7 @@ def test_crop_teacher_mode_and_mixed_labelled_batches(init_ckpt, monkeypatch):
     cfg = _cfg(init_ckpt, teacher_input="crop", crop=[48, 80], labelled=[{"name": lab.name, "kwargs": lab.kwargs}],
                labelled_per_batch=1)
     student = load_checkpoint(init_ckpt)
-    teacher = EMATeacher(student, every=cfg.ema_every)
+    teacher = EMATeacher(student, every=cfg.teacher.ema_every)
     unl = StepBatches([SYN.build(labels=False)], [1.0], batch_size=1, transform=None, seed=1, total_steps=2)
     labp = StepBatches([lab.build()], [1.0], batch_size=1, transform=None, seed=2, total_steps=2)
     seen = {}
@@ -271,7 +271,7 @@ def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_
     runs once per image, whatever the teacher's version; bad settings are refused."""
     pytest.importorskip("cv2")
     from cststereo import baselines
-    from cststereo.engine.selftrain import PseudoLabeller
+    from cststereo.selftrain.labels import PseudoLabeller
 
     ds = DatasetSpec("synthetic", {"preset": "source", "n": 2, "size": [64, 128], "seed": 3}).build(labels=False)
     s = ds[0]
@@ -295,7 +295,7 @@ def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_
     again = lab(("u", 0, 0), s.left, s.right)
     assert calls == [] and torch.equal(again["disp"][ok], sg[ok])
     # an image first drawn after the teacher moved: its range still comes from the start model
-    import cststereo.engine.selftrain as st
+    import cststereo.selftrain.labels as st
 
     ranges = []
     real_anchor = st.sgbm_anchor
@@ -317,7 +317,7 @@ def test_sgbm_anchors_replace_the_pseudo_labels_where_sgbm_has_a_disparity(init_
     moved = st.anchor_range(st.full_prediction(teacher.module, s1.left, s1.right, "cpu", cfg.iters))
     assert abs(moved - expect) > 1.0  # the check can tell them apart
     assert ranges == [pytest.approx(expect, rel=1e-6)]
-    with pytest.raises(Exception, match="anchor_weight must be > 0"):
+    with pytest.raises(Exception, match="anchor.weight must be > 0"):
         _cfg(init_ckpt, anchor="sgbm", anchor_weight=0.0)
     # a training step logs the share of anchored pixels
     pool = StepBatches([ds], [1.0], batch_size=2, transform=None, seed=1, total_steps=2)
@@ -348,7 +348,7 @@ def test_a_stricter_anchor_uniqueness_keeps_a_subset_of_the_same_anchors(init_ck
     assert int(ok10.sum()) - int(ok40.sum()) > 0.01 * ok10.numel()  # some anchors left out (2 %)
     both = ok10 & ok40
     assert float((a40[both] == a10[both]).float().mean()) > 0.97  # the kept ones unchanged
-    from cststereo.engine.selftrain import PseudoLabeller
+    from cststereo.selftrain.labels import PseudoLabeller
 
     plain = PseudoLabeller(EMATeacher(student, every=2), _cfg(init_ckpt).filters, torch.device("cpu"))(
         ("u", 0, 0), s.left, s.right)
@@ -356,7 +356,7 @@ def test_a_stricter_anchor_uniqueness_keeps_a_subset_of_the_same_anchors(init_ck
     assert torch.equal(m10["disp"][gone], a10[gone]) and torch.equal(m40["disp"][gone], plain["disp"][gone])
     assert torch.equal(m40["anchored"], ok40.float())
     for bad in (-1, 101, 2.5, True):
-        with pytest.raises(Exception, match="anchor_uniqueness"):
+        with pytest.raises(Exception, match="anchor.uniqueness"):
             _cfg(init_ckpt, anchor="sgbm", anchor_uniqueness=bad)
 
 
@@ -396,7 +396,7 @@ def test_sgbm_anchors_with_the_teacher_on_the_crops(init_ckpt, monkeypatch):
         assert torch.equal(seen["target"][b][ok], sg[ok])
         assert torch.allclose(seen["target"][b][~ok], crop_out.disp[0][~ok], atol=1e-5)
         assert torch.all(seen["weight"][b][ok] == 0.6)
-        assert torch.allclose(seen["weight"][b][~ok], crop_out.weight[0][~ok], atol=1e-6)
+        assert torch.allclose(seen["weight"][b][~ok], crop_out.weight[0][~ok], atol=1e-5)  # batch-2 vs batch-1 kernels: float noise
     assert 0.0 < logs["anchor_frac"] < 1.0
 
 
@@ -487,7 +487,7 @@ def test_mask_out_of_view_zeroes_the_weight_left_of_the_right_crop(init_ckpt, mo
 
 
 def test_bounded_size_keeps_the_aspect_under_the_bound():
-    from cststereo.engine.selftrain import bounded_size
+    from cststereo.selftrain.labels import bounded_size
 
     assert bounded_size(375, 1242, 0) == (375, 1242) and bounded_size(64, 128, 8192) == (64, 128)
     for h, w, bound in ((375, 1242, 100_000), (375, 450, 50_000), (1000, 1000, 4096)):
@@ -502,7 +502,7 @@ def test_teacher_max_pixels_bounds_the_teachers_input_and_scales_its_labels(init
     pixels (the shipped model's labels keep the ground truth's scale: without the width ratio they
     would be half of it); an image within the bound gets exactly the unbounded labels; bad bounds
     are refused."""
-    import cststereo.engine.selftrain as st
+    import cststereo.selftrain.labels as st
     from cststereo.errors import ConfigError
 
     s = DatasetSpec("synthetic", {"preset": "source", "n": 1, "size": [128, 256], "seed": 7}).build()[0]
@@ -528,8 +528,8 @@ def test_teacher_max_pixels_bounds_the_teachers_input_and_scales_its_labels(init
     for k in ("weight", "w_soft"):  # lower at the coarser size (measured 0.15 against 0.66), not gone
         assert 0 <= float(bounded[k].min()) and float(bounded[k].max()) <= 1 and float(bounded[k].mean()) > 0.02
     for bad in (-1, 100):
-        with pytest.raises(ConfigError, match="teacher_max_pixels"):
-            SelfTrainConfig(init="x", teacher_max_pixels=bad)
+        with pytest.raises(ConfigError, match="teacher.max_pixels"):
+            SelfTrainConfig.build(init="x", teacher_max_pixels=bad)
     student = load_checkpoint(init_ckpt)
     fn = SelfTrainStep(student, EMATeacher(student), None, None, _cfg(init_ckpt, teacher_max_pixels=5000),
                        torch.device("cpu"))

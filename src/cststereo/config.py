@@ -90,6 +90,9 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
     """Build dataclass ``cls`` from ``data``; unknown keys and bad types raise ConfigError."""
     if not isinstance(data, dict):
         raise ConfigError(f"{prefix or cls.__name__}: expected a mapping, got {type(data).__name__}")
+    upgrade = getattr(cls, "upgrade_dict", None)  # a config class that renamed keys translates them
+    if upgrade is not None:
+        data = upgrade(data)
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
@@ -123,10 +126,14 @@ def _field_type(typ: Any, name: str) -> Any:
 def replace(cfg: T, overrides: dict[str, Any]) -> T:
     """A copy of ``cfg`` with dotted-key ``overrides`` applied (validated like from_dict).
 
-    Keys name existing fields, except below a free-form mapping field (``dict[...]``, such as
+    Keys name existing fields (or an alias that the config class's ``translate_key`` maps to
+    one), except below a free-form mapping field (``dict[...]``, such as
     ``model_kwargs``): ``model_kwargs.max_disp=192`` adds or replaces that entry."""
     data = dataclasses.asdict(cfg)
+    translate = getattr(type(cfg), "translate_key", None)  # the aliases of a config class's renamed keys
     for key, value in overrides.items():
+        if translate is not None:
+            key = translate(key, value)
         parts = key.split(".")
         node, typ, free = data, type(cfg), False
         for p in parts[:-1]:

@@ -181,7 +181,7 @@ def start_run(args, cfg, *, command: str, on_finished=None) -> tuple[int | None,
         return 0, False
     created = check_run_out(args.out, resume=args.resume, overwrite=args.overwrite, command=command)
     if args.resume:
-        check_resume_config(args.out, to_dict(cfg))
+        check_resume_config(args.out, to_dict(cfg), getattr(type(cfg), "upgrade_dict", None))
         step = saved_step(args.out)
         if step >= cfg.steps:
             print(finished_message(command, args, step, cfg.steps))

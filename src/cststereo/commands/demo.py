@@ -34,21 +34,24 @@ def add_arguments(p) -> None:
 
     p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     p.add_argument("--quick", action="store_true", help="a short run (a few steps) to check the set-up")
-    p.add_argument("--checkpoint", "-c", default="raft_stereo_tiny-synth", help="pretrained model to start from")
+    p.add_argument("--checkpoint", "-c", default=None,
+                   help="pretrained model to start from (default: the demo recipe's, raft_stereo_tiny-synth)")
     p.add_argument("--left", default=None, help="your left image(s): file, folder or glob")
     p.add_argument("--right", default=None, help="your right image(s), paired by name as in predict --help")
     p.add_argument("--gt", default=None, help="optional ground truth disparity file(s) for evaluation only")
     add_scale_arg(p, "here the real pairs (Motorcycle or --left/--right) are resized by S for the evaluation and "
                      "the self-training, and the report's maps are at that size (default 0.5 for Motorcycle, "
                      "1 for your pairs)")
-    p.add_argument("--steps", type=int, default=None, help="self-training steps (default 240, --quick 12)")
+    p.add_argument("--steps", type=int, default=None, help="self-training steps (default: the demo recipe's 240, --quick 12)")
     p.add_argument("--anchor", choices=("auto", "none", "sgbm"), default=None,
                    help="sgbm: OpenCV SGBM's left-right-checked disparities of the unlabelled images replace "
                         "the teacher's pseudo-labels where SGBM has one, and count in the label-free choice "
                         "of the student (an option of this project, not the paper's; needs "
                         "opencv-python-headless). Default auto: sgbm on your --left/--right pairs when OpenCV "
                         "is installed, none on the bundled scenes")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a DemoConfig value")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a DemoConfig value, or a key of its self-training recipe `demo` "
+                        "(cststereo selftrain --list-presets), e.g. steps=120 or teacher.ema_every=20")
     p.add_argument("--seed", type=int, default=0)
     add_runtime_args(p)
 
@@ -56,8 +59,8 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from cststereo.commands._common import list_files, setup_runtime
     from cststereo.commands.predict import _pairs
-    from cststereo.config import parse_overrides, replace
-    from cststereo.engine.demo import QUICK, DemoConfig, run_demo
+    from cststereo.config import parse_overrides
+    from cststereo.engine.demo import QUICK, demo_config, run_demo
     from cststereo.errors import ConfigError
 
     setup_runtime(args)
@@ -81,7 +84,7 @@ def run(args) -> int:
         over["steps"] = args.steps
         over.setdefault("check_every", max(1, args.steps // 6))
     over.update(parse_overrides(args.set))
-    cfg = replace(DemoConfig(), over)
+    cfg = demo_config(over)
     result = run_demo(cfg, args.out, progress=not args.no_progress)
     key = result["main_set"]
     b, a = result["before"][key], result["after"][key]

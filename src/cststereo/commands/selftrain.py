@@ -1,79 +1,93 @@
 """``cststereo selftrain``: consistency-aware self-training on unlabelled stereo pairs."""
 from __future__ import annotations
 
+import argparse
+
 HELP = "self-train a pretrained model on unlabelled stereo pairs (CST-Stereo)"
-DESCRIPTION = """\
+_DESCRIPTION = """\
 Teacher-student self-training with consistency-weighted pseudo-labels (CST-Stereo):
 the EMA teacher predicts each unlabelled image at several scales (MRPCF weight w_rc) and keeps
 its per-iteration predictions (IPCF weight w_ic); the student learns from the teacher's
 prediction weighted by w_soft = w_rc * w_ic on strongly augmented crops. Labels of the
 unlabelled datasets are never read.
 
-Every ablation of the paper is a config value (use --set):
-  filters.mode=none|hard|soft        filters.filter=both|mrpcf|ipcf|lrc|dde
-  ema_every=K (or "never")           ema_decay=lambda
-  filters.scales=[1.5,1,0.75]        cache=true|false   teacher_input=full|crop
-  teacher_max_pixels=N (full-image teacher on images shrunk to at most N pixels; 0: off; coarser
-  labels, a bounded cost per cache refill whatever the images' size, docs/method.md)
-  teacher_batch_pixels=N (a step's full-image teacher passes of one image size batched, up to N
-  pixels per pass; 0: off; faster for small images on CPU, labels changed only by rounding)
-  cheaper teacher (options that change the labels, docs/method.md): filters.iters=8
-  (fewer teacher iterations), filters.ipcf_res=low (IPCF from the low-resolution iterations);
-  one that changes them only by rounding: compile_teacher=true (torch.compile, minutes of
-  compiling per teacher input size; pays with teacher_input=crop, docs/speed.md)
-  not in the paper: anchor=sgbm (OpenCV SGBM's checked disparities replace the pseudo-labels
-  where SGBM has one, weight anchor_weight, with either teacher_input; anchor_uniqueness=N is
-  SGBM's uniqueness ratio for them, 10: larger keeps fewer, cleaner anchors; the label-free
-  selection also counts disagreement with them unless select_anchors=false; needs
-  opencv-python-headless)
-  volume_max_disp=N (IGEV-family students: the geometry volume's range in px, a multiple of 32;
-  0 keeps the checkpoint's: 192 for the shipped selective_igev_tiny-synth, 96 for a tiny model
-  trained by its preset; give 192 to those to self-train on views enlarged past that, e.g.
-  --scale 1 1.5, docs/anchors.md)
-  val_scale=S (a labelled val_dataset's views predicted at S times their size, scored at theirs,
-  as evaluate --scale S: validate at the size the student will be used at)
+Presets (--preset NAME: the recipe's config and, unless --scale is given, its scales; any key
+still takes --set; --list-presets prints this table in Markdown with where each is recorded):
+{presets}
+
+The config is grouped (--print-config shows it; docs/recipes.md lists every key):
+  run:        init, model, steps, batch_size, crop, lr, train_iters, gamma, freeze_bn, seed, ...
+  data.*      datasets, labelled, labelled_per_batch, val_dataset, val_every, val_iters, val_scale
+  filters.*   the paper's weights: mode=none|hard|soft, filter=both|mrpcf|ipcf|lrc|dde,
+              scales=[1.5,1,0.75], iters=N (fewer teacher iterations), ipcf_res=full|low
+  teacher.*   ema_every=K (or "never"), ema_decay=lambda, cache=true|false, input=full|crop,
+              max_pixels=N (the full-image teacher on images shrunk to at most N pixels; coarser
+              labels, a bounded cost per image), batch_pixels=N (a step's teacher passes of one
+              image size batched; labels changed only by rounding), compile=true (torch.compile;
+              pays with input=crop, docs/speed.md)
+  anchor.*    not in the paper: method=sgbm (OpenCV SGBM's checked disparities replace the
+              pseudo-labels where SGBM has one; needs opencv-python-headless), weight=W,
+              uniqueness=N (SGBM's uniqueness ratio, 10: larger keeps fewer, cleaner anchors)
+  selection.* rule=unsupervised|val|last, images=N, every=N, tolerance=F, stop_patience=N,
+              anchors=true|false (the label-free score also counts disagreement with the anchors)
+  augment.*   enabled=true|false and the strong augmentation's ranges
+The flat keys of earlier versions still work as aliases (ema_every -> teacher.ema_every,
+select_images -> selection.images, anchor=sgbm -> anchor.method=sgbm, strong_augment ->
+augment.enabled, ...), and runs saved with them still resume.
+volume_max_disp=N (IGEV-family students: the geometry volume's range in px, a multiple of 32; 0
+keeps the checkpoint's: 192 for the shipped selective_igev_tiny-synth) lets a student learn
+disparities beyond its checkpoint's volume, e.g. on enlarged views (--scale 1 1.5).
 
 The run ends by naming the checkpoint to use next and why. An --out that already holds a run
 is refused unless --resume (continue it; alone it reads the saved config, --set steps=N
 extends it) or --overwrite (start afresh). Ctrl-C names the last saved step and the command
 that resumes it.
 
-Presets (--preset NAME; any key still takes --set):
-  real         the recipe measured on real scenes (docs/anchors.md): selective_igev_tiny-synth,
-               SGBM anchors (needs opencv-python-headless), lr 3e-4 without strong augmentation,
-               BatchNorm2d frozen, K=20, 200 steps; give the images with --unlabelled (best at
-               their size and half: --scale 0.5 1)
-  real-wide    the same anchors, lr and frozen BatchNorm2d on the images at their size and 1.5x it
-               (--scale 1 1.5) with 128x256 crops, a frozen teacher, 400 steps; then predict at
-               --scale 1.5 (stored-size views) or 2 (half-size views) while the disparities at that
-               scale stay under the model's 192 px volume (docs/anchors.md)
-  tiny-target  CST on the synthetic weak-texture target from raft_stereo_tiny-synth (CPU minutes)
-  paper        the paper's recipe at full scale (RAFT-Stereo, a GPU job; give --init)
-
 Examples:
+  cststereo selftrain --preset real-wide --unlabelled folder --root my_pairs \\
+      --out runs/cst_wide --threads 2
   cststereo selftrain --init raft_stereo_tiny-synth --unlabelled folder --root my_pairs \\
       --out runs/cst --set steps=500 --threads 2
-  cststereo selftrain --preset real --unlabelled folder --root my_pairs --scale 0.5 1 \\
-      --out runs/cst_real --threads 2
-  cststereo selftrain --preset real-wide --unlabelled folder --root my_pairs --scale 1 1.5 \\
-      --out runs/cst_wide --threads 2
   cststereo selftrain --preset tiny-target --out runs/cst_synth --set filters.mode=hard
   cststereo selftrain --init raftstereo-sceneflow.pth --set model=raft_stereo \\
       --unlabelled holopix50k --root Holopix50k --set crop=[320,720] --out runs/holo
   torchrun --nproc_per_node 2 -m cststereo selftrain --preset tiny-target --out runs/cst2
-(the fourth with the authors' RAFT-Stereo weights; on a GPU add --device cuda; the last on 2
-processes: batch_size is the global batch, see docs/distributed.md). The first writes
-runs/cst/best_student.safetensors, the checkpoint to use next (the run's last line says why).
+(the first self-trains at the preset's scales 1 and 1.5, then predict its students at --scale
+1.5; the fourth with the authors' RAFT-Stereo weights; on a GPU add --device cuda; the last on
+2 processes: batch_size is the global batch, see docs/distributed.md). Each writes
+OUT/best_student.safetensors, the checkpoint to use next (the run's last line says why).
 A killed run resumes exactly with --resume (a damaged last trainer state falls back to the
 previous one, trainer_state.prev.pt); a non-finite loss or gradient skips the step, and the
 run stops after max_nonfinite_in_a_row (default 10) such steps in a row.
 """
 
 
+def __getattr__(name: str):
+    """``DESCRIPTION`` is built on first use, from the recipe table (engine/recipes.py)."""
+    if name == "DESCRIPTION":
+        from cststereo.engine.recipes import help_lines
+
+        return _DESCRIPTION.format(presets=help_lines())
+    raise AttributeError(name)
+
+
+class _ListPresets(argparse.Action):
+    """``--list-presets``: print the recipe table and exit (as ``--version`` does, so that no other
+    option is needed)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from cststereo.engine.recipes import markdown_table
+
+        print(markdown_table())
+        parser.exit()
+
+
 def add_arguments(p) -> None:
     from cststereo.commands._common import add_run_args, add_runtime_args, add_scale_arg
 
-    p.add_argument("--preset", default=None, help="named recipe: real, tiny-target, paper (listed above)")
+    p.add_argument("--preset", default=None, help="named recipe (listed above; --list-presets)")
+    p.add_argument("--list-presets", action=_ListPresets, nargs=0,
+                   help="print the table of presets (Markdown: what, scales, needs, results) and exit")
     p.add_argument("--config", default=None, help="JSON file with a full SelfTrainConfig")
     p.add_argument("--init", default=None, help="checkpoint to start teacher and student from")
     p.add_argument("--unlabelled", default=None, metavar="DATASET",
@@ -102,6 +116,7 @@ def run(args) -> int:
 
     from cststereo.commands import _common as C
     from cststereo.config import from_dict, parse_overrides, replace
+    from cststereo.engine import recipes
     from cststereo.engine import selftrain as ST
     from cststereo.engine.distributed import is_main_process
     from cststereo.engine.trainer import saved_step
@@ -116,12 +131,12 @@ def run(args) -> int:
         with open(args.config) as fh:
             cfg = from_dict(ST.SelfTrainConfig, json.load(fh))
     elif args.preset:
-        cfg = ST.get_preset(args.preset)
+        cfg = recipes.get_preset(args.preset)
     elif alone:  # --resume alone: the run's own config
         cfg = C.resume_alone_config(ST.SelfTrainConfig, args.out)
     else:
         cfg = None
-    overrides = parse_overrides(args.set)
+    overrides = {ST.SelfTrainConfig.translate_key(k, v): v for k, v in parse_overrides(args.set).items()}
     if args.device_given:
         overrides.setdefault("device", args.device)
     elif not args.resume:
@@ -131,6 +146,12 @@ def run(args) -> int:
     if args.init:
         overrides["init"] = args.init
     scales = list(args.scale) if args.scale is not None else None
+    if (scales is None and args.preset and recipes.get_recipe(args.preset).train_scales and args.unlabelled
+            and "scale" not in parse_overrides(args.data)):
+        scales = list(recipes.get_recipe(args.preset).train_scales)  # the preset's own scales
+        print(f"cststereo selftrain: the preset {args.preset} self-trains at --scale "
+              f"{' '.join(f'{s:g}' for s in scales)} and its students predict at --scale "
+              f"{recipes.get_recipe(args.preset).predict_scale:g} (give --scale to change)", file=sys.stderr)
     shown = "--scale " + " ".join(f"{s:g}" for s in scales or ())
     if scales is not None and len(set(scales)) < len(scales):
         raise ConfigError(f"{shown}: a scale is given twice")
@@ -140,36 +161,37 @@ def run(args) -> int:
             kw["root"] = args.root
         if scales is not None and "scale" in kw and [float(kw["scale"])] != scales:
             raise ConfigError(f"{shown} and --data scale={kw['scale']} disagree; give one")
-        overrides["datasets"] = [{"name": args.unlabelled, "kwargs": {**kw, "scale": s} if s is not None else kw,
+        overrides["data.datasets"] = [{"name": args.unlabelled, "kwargs": {**kw, "scale": s} if s is not None else kw,
                                   "weight": 1.0} for s in (scales or [None])]
         if args.preset:  # the preset's validation set belongs to its own data
-            overrides.setdefault("val_dataset", None)
-            overrides.setdefault("val_every", 0)
+            overrides.setdefault("data.val_dataset", None)
+            overrides.setdefault("data.val_every", 0)
     elif args.data or args.root:
         raise ConfigError("--data and --root describe --unlabelled DATASET; give --unlabelled too")
-    if args.preset and not cfg.datasets and "datasets" not in overrides:
+    if args.preset and not cfg.data.datasets and "data.datasets" not in overrides:
         raise ConfigError(f"the preset {args.preset} names no images to self-train on: give --unlabelled "
                           "DATASET (e.g. --unlabelled folder --root my_pairs)")
     if cfg is None:
-        if "init" not in overrides or "datasets" not in overrides:
+        if "init" not in overrides or "data.datasets" not in overrides:
             raise ConfigError("give --init CHECKPOINT and --unlabelled DATASET (or --preset / --config, "
                               "or --resume alone to continue the run in --out)")
         cfg = ST.SelfTrainConfig()
     cfg = replace(cfg, overrides)
     if scales is not None and not args.unlabelled:  # the datasets of --preset / --config / the run
-        cfg = replace(cfg, {"datasets": _with_scale(cfg.datasets, scales)})
+        cfg = replace(cfg, {"data.datasets": _with_scale(cfg.data.datasets, scales)})
     if args.skip_bad:
-        cfg = replace(cfg, {"datasets": [{"name": d.name, "kwargs": {**d.kwargs, "skip_bad": True},
-                                          "weight": d.weight} for d in cfg.datasets]})
+        cfg = replace(cfg, {"data.datasets": [{"name": d.name, "kwargs": {**d.kwargs, "skip_bad": True},
+                                               "weight": d.weight} for d in cfg.data.datasets]})
     code, created = C.start_run(args, cfg, command="selftrain",
                                 on_finished=lambda: print(recommendation(args.out, cfg)))
     if code is not None:
         return code
-    every = parse_every(cfg.ema_every)
+    every = parse_every(cfg.teacher.ema_every)
     if every is not None and every > cfg.steps:
-        print(f"cststereo selftrain: warning: ema_every={every} exceeds steps={cfg.steps}: the teacher is "
-              "never updated and teacher.safetensors stays the --init model; lower it (e.g. --set "
-              f"ema_every={max(1, cfg.steps // 10)}) or write ema_every=never to mean it", file=sys.stderr)
+        print(f"cststereo selftrain: warning: teacher.ema_every={every} exceeds steps={cfg.steps}: the teacher "
+              "is never updated and teacher.safetensors stays the --init model; lower it (e.g. --set "
+              f"teacher.ema_every={max(1, cfg.steps // 10)}) or write teacher.ema_every=never to mean it",
+              file=sys.stderr)
     progress = "lines" if args.no_progress else True
     paths = C.guard_run(lambda: ST.selftrain(cfg, args.out, resume=args.resume, progress=progress,
                                              dist_backend=args.dist_backend),
@@ -185,8 +207,8 @@ def run(args) -> int:
         import shlex
 
         print(f"stopped at step {step} of steps={cfg.steps}: the selection score did not improve in "
-              f"{cfg.stop_patience} checks in a row (stop_patience). To train on anyway: cststereo selftrain "
-              f"--out {shlex.quote(str(args.out))} --resume --set stop_patience=0")
+              f"{cfg.selection.stop_patience} checks in a row (selection.stop_patience). To train on anyway: "
+              f"cststereo selftrain --out {shlex.quote(str(args.out))} --resume --set selection.stop_patience=0")
     print(recommendation(args.out, cfg, step))
     return 0
 
@@ -220,12 +242,13 @@ def recommendation(out, cfg, end_step: int | None = None) -> str:
     from cststereo.selftrain.ema import parse_every
 
     out = Path(out)
-    every = parse_every(cfg.ema_every)
+    every = parse_every(cfg.teacher.ema_every)
+    decay = cfg.teacher.ema_decay
     last = cfg.steps if end_step is None else end_step
     n_updates = 0 if every is None else last // every
-    moved = 1 - cfg.ema_decay ** n_updates
+    moved = 1 - decay ** n_updates
     teacher = ("the teacher never moved (it is the --init model)" if n_updates == 0 else
-               f"teacher.safetensors is the EMA teacher ({n_updates} updates, each {1 - cfg.ema_decay:g} of the "
+               f"teacher.safetensors is the EMA teacher ({n_updates} updates, each {1 - decay:g} of the "
                f"way to the student: about {100 * moved:.0f} % of the way from the start)")
     info_path = out / "best_student.json"
     info = {}
@@ -239,7 +262,7 @@ def recommendation(out, cfg, end_step: int | None = None) -> str:
         shown = f"{value:.4g}" if isinstance(value, (int, float)) else "?"
         kept, low_step = info.get("kept_value", value), info.get("min_step", step)
         if low_step != step and isinstance(kept, (int, float)):  # a later, near-equal check
-            shown = (f"{kept:.4g}, within select_tolerance={cfg.tolerance:g} of the lowest, {shown} "
+            shown = (f"{kept:.4g}, within selection.tolerance={cfg.tolerance:g} of the lowest, {shown} "
                      f"at step {low_step}: of near-equal students the later")
         why = {"unsupervised": f"the lowest label-free consistency score ({shown}) on unlabelled images",
                "val": f"the lowest validation EPE ({shown} px) on the labelled val_dataset",

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -32,23 +32,18 @@ REAL_DEMO = Path(__file__).resolve().parents[1] / "assets" / "real_demo"
 
 @dataclass(frozen=True)
 class DemoConfig:
-    checkpoint: str = "raft_stereo_tiny-synth"
+    """The demo's own choices; its self-training is the recipe ``recipe`` of the recipe table
+    (:mod:`cststereo.engine.recipes`) with ``selftrain`` (SelfTrainConfig keys, grouped or flat)
+    applied. Build one from user keys with :func:`demo_config`."""
+
+    checkpoint: str | None = None  # the model to start from; None: the recipe's init
+    recipe: str = "demo"
+    selftrain: dict[str, Any] = field(default_factory=dict)
     real_scale: float = 0.5  # Motorcycle 500x741 -> 250x370; the user's pairs: their scale
     left: tuple[str, ...] = ()  # user pairs instead of the bundled scenes
     right: tuple[str, ...] = ()
     gt: tuple[str, ...] = ()
     unlabelled: int = 8  # bundled unlabelled real scenes to self-train on (at most 8)
-    steps: int = 240
-    check_every: int = 40  # label-free selection score every N steps
-    select_images: int = 8
-    batch_size: int = 4
-    crop: tuple[int, int] = (96, 192)
-    lr: float = 1e-4
-    ema_every: int = 10
-    ema_decay: float = 0.99
-    scales: tuple[float, ...] = (1.5, 1.0, 0.75)
-    mode: str = "soft"
-    filter: str = "both"
     # "auto": full-image teacher with its cache on the bundled half-size scenes, the teacher on the
     # crops for the user's pairs (a step then costs the same whatever the number and size of images)
     teacher_input: Literal["auto", "full", "crop"] = "auto"
@@ -60,6 +55,29 @@ class DemoConfig:
     sgbm: bool = True  # compare with OpenCV SGBM when opencv-python-headless is installed
     seed: int = 0
     device: str = "cpu"
+
+
+# keys of the demo's earlier flat config -> the recipe's key they set (check_every sets the
+# selection interval, and the checkpoint interval with it)
+DEMO_ALIASES = {"check_every": "selection.every", "select_images": "selection.images", "scales": "filters.scales",
+                "mode": "filters.mode", "filter": "filters.filter"}
+
+
+def demo_config(keys: dict[str, Any]) -> DemoConfig:
+    """A DemoConfig from user keys: the demo's own fields, and any other key (a SelfTrainConfig
+    key, or one of :data:`DEMO_ALIASES`) as an override of its self-training recipe (checked at once)."""
+    import dataclasses
+
+    from cststereo.config import replace
+
+    own = {f.name for f in dataclasses.fields(DemoConfig)}
+    mine = {k: v for k, v in keys.items() if k in own}
+    recipe = {DEMO_ALIASES.get(k, k): v for k, v in keys.items() if k not in own}
+    cfg = replace(DemoConfig(), mine)
+    if recipe:
+        cfg = dataclasses.replace(cfg, selftrain={**cfg.selftrain, **recipe})
+    selftrain_config(cfg, [], "full", "none")  # an unknown or bad key fails here, before any work
+    return cfg
 
 
 QUICK = dict(steps=12, check_every=6, select_images=2, unlabelled=2)
@@ -135,29 +153,29 @@ def resolve_anchor(cfg: DemoConfig) -> tuple[str, str]:
     return "sgbm", "SGBM anchors (anchor=auto on your pairs)"
 
 
-def filter_config(cfg: DemoConfig):
-    """The CST filters of the demo's teacher (and of its weight-ranking step)."""
-    from cststereo.selftrain.teacher import FilterConfig
-
-    return FilterConfig(scales=cfg.scales, mode=cfg.mode, filter=cfg.filter)
-
-
 def selftrain_config(cfg: DemoConfig, unl_specs, teacher_input: str, anchor: str):
-    """The demo's self-training run on ``unl_specs`` (also what benchmarks/demo_budget.py runs)."""
-    from cststereo.engine.selftrain import SelfTrainConfig
+    """The demo's self-training run on ``unl_specs``: its recipe with its overrides, the teacher
+    input and anchors the demo chose (also what benchmarks/demo_budget.py runs)."""
+    from cststereo.config import replace
+    from cststereo.engine.recipes import get_preset
+    from cststereo.engine.selftrain_config import SelfTrainConfig
     from cststereo.models import resolve_checkpoint
 
-    return SelfTrainConfig(
-        init=str(resolve_checkpoint(cfg.checkpoint)), datasets=tuple(unl_specs), select="unsupervised",
-        select_images=cfg.select_images, select_every=cfg.check_every, batch_size=cfg.batch_size,
-        crop=cfg.crop, steps=cfg.steps, lr=cfg.lr, filters=filter_config(cfg), ema_every=cfg.ema_every,
-        ema_decay=cfg.ema_decay, teacher_input=teacher_input, anchor=anchor, seed=cfg.seed,
-        save_every=cfg.check_every, log_every=5, device=cfg.device)
+    base = get_preset(cfg.recipe)
+    over = {SelfTrainConfig.translate_key(k, v): v for k, v in cfg.selftrain.items()}
+    if "selection.every" in over:  # a checkpoint at each check, as the recipe has
+        over.setdefault("save_every", over["selection.every"])
+    st = replace(base, over)
+    init = cfg.checkpoint or st.init
+    return replace(st, {"init": str(resolve_checkpoint(init)) if unl_specs else init,
+                        "data.datasets": list(unl_specs), "teacher.input": teacher_input,
+                        "anchor.method": anchor, "seed": cfg.seed, "device": cfg.device})
 
 
 def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """Run the whole job; returns the metrics.json content (also written to ``out_dir``)."""
     from cststereo.engine.confidence import evaluate_confidence
+    from cststereo.engine.recipes import get_preset
     from cststereo.engine.evaluate import evaluate, predict
     from cststereo.engine.selftrain import selftrain
     from cststereo.models import load_checkpoint
@@ -168,7 +186,10 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     torch.manual_seed(cfg.seed)
     anchor, anchor_note = resolve_anchor(cfg)
     evals, unl_specs, main_key = demo_datasets(cfg)
-    model = load_checkpoint(cfg.checkpoint, device=cfg.device)
+    teacher_input = cfg.teacher_input if cfg.teacher_input != "auto" else ("crop" if cfg.left else "full")
+    st_cfg = selftrain_config(cfg, unl_specs, teacher_input, anchor)
+    checkpoint = cfg.checkpoint or get_preset(cfg.recipe).init
+    model = load_checkpoint(checkpoint, device=cfg.device)
     say = (lambda s: print(s, flush=True)) if progress else (lambda s: None)
     unlabelled_pairs = unl_specs[0].build(labels=False) if cfg.left and not cfg.gt else None
     first_pred: dict[str, np.ndarray] = {}  # tag -> prediction of the main set's first pair
@@ -194,12 +215,12 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
                 _save_pred(out / "predictions" / "user_pairs" / f"{s.name}_{tag}.pfm", d.cpu().numpy())
         return res
 
-    say(f"[1/4] evaluating {cfg.checkpoint} and SGBM before self-training")
+    say(f"[1/4] evaluating {checkpoint} and SGBM before self-training")
     before = score(model, "before")
     sgbm, sgbm_scenes, sgbm_note = _sgbm_scores(evals, cfg.sgbm)
     for key, scenes in sgbm_scenes.items():
         per_scene[key]["sgbm"] = scenes
-    filt = filter_config(cfg)
+    filt = st_cfg.filters
     say("[2/4] ranking quality of the pseudo-label weights on the pretrained teacher")
     confidence, conf_curves = {}, {}
     for key, ds in evals.items():
@@ -208,10 +229,8 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
                            for k, v in c["filters"].items()}
         if key == main_key:
             conf_curves = c["curves"]
-    teacher_input = cfg.teacher_input if cfg.teacher_input != "auto" else ("crop" if cfg.left else "full")
-    say(f"[3/4] self-training for {cfg.steps} steps on the unlabelled real images "
+    say(f"[3/4] self-training for {st_cfg.steps} steps on the unlabelled real images "
         f"(teacher on the {'crops' if teacher_input == 'crop' else 'full images, cached'}; {anchor_note})")
-    st_cfg = selftrain_config(cfg, unl_specs, teacher_input, anchor)
     run_dir = out / "selftrain"
     paths = selftrain(st_cfg, run_dir, progress=progress, tensorboard=False)
     best = json.loads((run_dir / "best_student.json").read_text())
@@ -229,7 +248,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     unchanged = best["step"] == 0
     keep = ("selftrain/best_student.safetensors is the unchanged pretrained model: no self-trained "
             "checkpoint scored better on the label-free criterion, so keep using "
-            f"{cfg.checkpoint}" if unchanged else
+            f"{checkpoint}" if unchanged else
             f"selftrain/best_student.safetensors (the student of step {best['step']}, best label-free "
             "score on the unlabelled images); use it with `cststereo predict -c OUT/selftrain/"
             "best_student.safetensors` (add `--fuse-sgbm` to take OpenCV SGBM's disparity where its "
@@ -237,7 +256,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     result = {
         "before": before, "after": after, "after_teacher": after_teacher, "after_fused": after_fused, "sgbm": sgbm,
         "sgbm_settings": sgbm_note, "per_scene_epe": per_scene, "confidence": confidence,
-        "main_set": main_key, "steps": cfg.steps, "selected_step": best["step"],
+        "main_set": main_key, "steps": st_cfg.steps, "selected_step": best["step"],
         "selected_is_start": unchanged, "keep": keep, "teacher_input": teacher_input,
         "seconds": time.time() - t_start, "resolution": _resolution(evals, cfg),
         "selection": ("student checkpoint with the lowest label-free score"
@@ -246,10 +265,10 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
                       "+ left-right consistency"
                       + (", half and half with the share of SGBM-anchored pixels it disagrees with"
                          if anchor == "sgbm" else "")
-                      + f", {cfg.select_images} unlabelled images, every {cfg.check_every} steps, step 0 "
+                      + f", {st_cfg.selection.images} unlabelled images, every {st_cfg.select_interval} steps, step 0 "
                       "included); no ground truth used to train or to choose"),
         "anchor": anchor, "anchor_note": anchor_note,
-        "config": to_dict(cfg), "checkpoint": cfg.checkpoint,
+        "config": to_dict(cfg), "selftrain_config": to_dict(st_cfg), "checkpoint": checkpoint,
     }
     write_json(out / "metrics.json", result)
     from cststereo.engine.demo_report import build_demo_report

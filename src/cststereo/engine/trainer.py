@@ -401,7 +401,7 @@ RUN_MARKERS = ("config.json", STATE_FILE, "log.jsonl")
 RUN_FILES = RUN_MARKERS + ("best_student.json", "trainer_state.prev.pt")
 # Config keys a resume may change: the length of the run, where it runs, the divergence patience,
 # the label-free stopping patience and selection tolerance (selftrain).
-RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row", "stop_patience", "select_tolerance")
+RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row", "selection.stop_patience", "selection.tolerance")
 # Keys added after runs were saved without them: a saved config lacking one ran with this value.
 ADDED_KEYS = {"amp": "none", "max_nonfinite_in_a_row": 10, "compile_teacher": False, "schedule_pad": 100,
               "freeze_bn": False, "mask_out_of_view": False, "anchor_uniqueness": 10, "volume_max_disp": 0}
@@ -459,8 +459,9 @@ def clear_run_dir(out: Path) -> list[str]:
     return removed
 
 
-def check_resume_config(out: Path, cfg_dict: dict) -> dict:
-    """Compare ``cfg_dict`` with the config saved in ``out``; returns the saved one.
+def check_resume_config(out: Path, cfg_dict: dict, upgrade=None) -> dict:
+    """Compare ``cfg_dict`` with the config saved in ``out``; returns the saved one (``upgrade``:
+    a function that brings a config saved by an earlier version to today's keys first).
 
     Only ``steps`` (to extend or shorten the run) and ``device`` may differ; any other difference
     is refused with the keys that differ, since the run would not continue exactly.
@@ -471,6 +472,8 @@ def check_resume_config(out: Path, cfg_dict: dict) -> dict:
     if not path.exists():
         raise ConfigError(f"--resume: no config.json in {out}; run without --resume to start")
     saved = json.loads(path.read_text())
+    if upgrade is not None and isinstance(saved, dict):
+        saved = upgrade(saved)
     keys = [k for k in config_diff(saved, cfg_dict) if k not in RESUME_MAY_CHANGE
             and not (k not in saved and k in ADDED_KEYS and cfg_dict.get(k) == ADDED_KEYS[k])]
     if keys:
@@ -490,7 +493,7 @@ def _lookup(d: dict, dotted: str):
     return d
 
 
-def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool) -> Path:
+def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool, upgrade=None) -> Path:
     """Check (resume) or write (fresh run) ``out/config.json``; returns the trainer-state path.
 
     A resume needs the saved trainer state and the same config, except ``steps`` (a run may be
@@ -507,7 +510,7 @@ def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool) -> Path:
     if resume:
         if not has_state(out):
             raise ConfigError(f"--resume: no trainer state in {out}; run without --resume to start")
-        check_resume_config(out, cfg_dict)
+        check_resume_config(out, cfg_dict, upgrade)
     elif holds_run(out):
         try:
             step = saved_step(out)
@@ -521,14 +524,15 @@ def prepare_run_dir(out: Path, cfg_dict: dict, resume: bool) -> Path:
     return state_path
 
 
-def open_run(out: Path, cfg_dict: dict, resume: bool, dist: Dist = SINGLE) -> tuple[Path, dict | None, int]:
-    """Rank 0 checks (resume) or writes the run directory and reads the state to resume from
-    (the previous one when the last is damaged), which every rank then gets: (state path, state
-    or None, start step)."""
+def open_run(out: Path, cfg_dict: dict, resume: bool, dist: Dist = SINGLE,
+             upgrade=None) -> tuple[Path, dict | None, int]:
+    """Rank 0 checks (resume; ``upgrade`` as in :func:`check_resume_config`) or writes the run
+    directory and reads the state to resume from (the previous one when the last is damaged),
+    which every rank then gets: (state path, state or None, start step)."""
     state = None
     if dist.is_main:
         out.mkdir(parents=True, exist_ok=True)
-        prepare_run_dir(out, cfg_dict, resume)
+        prepare_run_dir(out, cfg_dict, resume, upgrade)
         if resume:
             remove_stale_temps(out)
             state = load_resume_state(out)[0]

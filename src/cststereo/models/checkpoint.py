@@ -185,8 +185,9 @@ def train_scale(meta: Mapping[str, Any] | None) -> float | None:
     """The image scale a (self-)trained checkpoint was trained at, from its metadata, or None.
 
     ``extra["train_scale"]`` when recorded; else, for a self-trained checkpoint, the ``scale``
-    option of its unlabelled datasets (``selftrain_config.datasets[*].kwargs.scale``; 1 for a
-    reader that takes a scale and was given none). None when unknown or when the datasets differ.
+    option of its unlabelled datasets (``selftrain_config.data.datasets[*].kwargs.scale``, or the
+    flat ``datasets`` of checkpoints saved before the config was grouped; 1 for a reader that
+    takes a scale and was given none). None when unknown or when the datasets differ.
     """
     extra = (meta or {}).get("extra") or {}
     if isinstance(extra.get("train_scale"), (int, float)):
@@ -197,7 +198,8 @@ def train_scale(meta: Mapping[str, Any] | None) -> float | None:
     from cststereo.data.registry import dataset_options
 
     scales = set()
-    for spec in cfg.get("datasets") or ():
+    data = cfg.get("data") if isinstance(cfg.get("data"), Mapping) else cfg
+    for spec in data.get("datasets") or ():
         if not isinstance(spec, Mapping):
             return None
         kw = spec.get("kwargs") or {}

@@ -1,6 +1,13 @@
-"""Self-training pieces of CST-Stereo: filters, teacher passes, EMA teacher, strong augmentation.
+"""Self-training pieces of CST-Stereo, each with its options where it is defined:
 
-All of them are independent of datasets and of the training loop (architecture.md, principle 7).
+* ``filters`` / ``teacher``: MRPCF, IPCF, LRC, DDE and the teacher's multi-scale passes (FilterConfig);
+* ``labels``: the pseudo-labeller, full images cached per teacher version (TeacherConfig);
+* ``anchors``: OpenCV SGBM's checked disparities as anchors (AnchorConfig);
+* ``ema``: the EMA teacher; ``augment``: strong augmentation of the student's input (StrongAugConfig);
+* ``selection``: the label-free score; ``selector``: which student a run keeps (SelectorConfig).
+
+All of them are independent of datasets and of the training loop (architecture.md, principle 7),
+which lives in ``cststereo.engine.selftrain`` with its grouped config and the recipe table.
 """
 from cststereo.selftrain.augment import AugParams, StrongAugConfig, apply_params, sample_params, strong_augment
 from cststereo.selftrain.ema import EMAConfig, EMATeacher

@@ -28,6 +28,7 @@ class StrongAugConfig:
         of the image side, replaced by its own mean colour.
     blur_prob / blur_sigma: Gaussian blur (px), same sigma on both views.
     noise_prob / noise_std: additive Gaussian noise (0..255 units), independent per view/pixel.
+    enabled: self-training augments the student's input only when True (``augment.enabled``).
     """
 
     saturation: tuple[float, float] = (0.0, 1.4)
@@ -38,6 +39,7 @@ class StrongAugConfig:
     blur_sigma: tuple[float, float] = (0.1, 2.0)
     noise_prob: float = 0.5
     noise_std: tuple[float, float] = (1.0, 8.0)
+    enabled: bool = True
 
     def __post_init__(self) -> None:
         for name in ("saturation", "brightness", "occlusion_frac", "blur_sigma", "noise_std"):
