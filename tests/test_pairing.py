@@ -108,3 +108,26 @@ def test_pairs_dataset_is_documented(capsys):
     assert "pairs" in out and "--data left=" in out
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert "--dataset pairs --data left=" in readme
+
+
+def test_right_images_without_a_left_image_are_an_error_that_names_them(ckpt, tmp_path, capsys):
+    """1 left and 2 right images: the extra right image is named, not silently left out, by
+    predict (files, folders, globs) and by the folder reader; a split may leave rights unused."""
+    import json
+
+    _img(tmp_path / "left" / "a.png")
+    _img(tmp_path / "right" / "a.png")
+    _img(tmp_path / "right" / "b.png")
+    out = tmp_path / "pred"
+    for right in (str(tmp_path / "right"), str(tmp_path / "right" / "*.png")):
+        rc = main(["predict", "-c", ckpt, "--left", str(tmp_path / "left"), "--right", right,
+                   "--out", str(out), "--iters", "1"])
+        err = capsys.readouterr().err
+        assert rc == 1 and "1 right image(s)" in err and "have no left image: " in err and "b.png;" in err, err
+        assert not out.exists() or not list(out.glob("*.pfm"))
+    with pytest.raises(FileFormatError, match=r"folder: 1 right image\(s\) in .*right have no left image: .*b\.png"):
+        build_dataset("folder", root=str(tmp_path))
+    (tmp_path / "splits.json").write_text(json.dumps({"train": ["a"]}))
+    assert len(build_dataset("folder", root=str(tmp_path), split="train")) == 1
+    (tmp_path / "right" / "b.png").unlink()
+    assert len(build_dataset("folder", root=str(tmp_path))) == 1

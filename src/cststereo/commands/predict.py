@@ -109,12 +109,13 @@ def add_arguments(p) -> None:
 def _pairs(left: str, right: str) -> list[tuple[str, str]]:
     """Left/right files, folders or globs -> list of (left, right) paths, paired by name (the
     same stem, or stems that differ only in _L/_R, left/right, im0/im1, view1/view5). One file
-    given on each side is paired as given (with a note when the names do not correspond)."""
+    given on each side is paired as given (with a note when the names do not correspond); a right
+    image that no left image pairs with is an error naming it (never silently left out)."""
     import sys
     from pathlib import Path
 
     from cststereo.commands._common import list_files
-    from cststereo.data.datasets import PAIR_NAMING, match_pairs, unmatched_left
+    from cststereo.data.datasets import PAIR_NAMING, match_pairs, unmatched_error, unmatched_left, unmatched_right
     from cststereo.errors import InputError
 
     lefts, rights = list_files(left, IMAGE_SUFFIXES), list_files(right, IMAGE_SUFFIXES)
@@ -131,6 +132,9 @@ def _pairs(left: str, right: str) -> list[tuple[str, str]]:
         q = unmatched_left(lefts, rights)
         raise InputError(f"no right image for left image {q} among the {len(rights)} of {right!r}; "
                          f"left and right images are paired by {PAIR_NAMING}")
+    extra = unmatched_right(matched, rights)
+    if extra:
+        raise InputError(unmatched_error(extra, repr(right)))
     return [(str(lq), str(rq)) for _, lq, rq in matched]
 
 

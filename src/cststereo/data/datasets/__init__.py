@@ -46,7 +46,9 @@ from cststereo.data.datasets.folder import (
     FolderDataset,
     Pairs,
     match_pairs,
+    unmatched_error,
     unmatched_left,
+    unmatched_right,
 )
 from cststereo.data.datasets.motorcycle import _MOTORCYCLE_CALIB, Motorcycle
 

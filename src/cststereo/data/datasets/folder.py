@@ -91,6 +91,19 @@ def unmatched_left(lefts: Sequence[Path], rights: Sequence[Path]) -> Path:
     return next((Path(q) for q in lefts if Path(q).stem not in stems), Path(lefts[0]))
 
 
+def unmatched_right(matched: Sequence[tuple[str, Path, Path]], rights: Sequence[Path]) -> list[Path]:
+    """The right images that ``matched`` (from :func:`match_pairs`) paired with no left image."""
+    used = {Path(r) for _, _, r in matched}
+    return [Path(r) for r in rights if Path(r) not in used]
+
+
+def unmatched_error(extra: Sequence[Path], where: str) -> str:
+    """The message for right images without a left image (at most 5 named, then a count)."""
+    shown = ", ".join(str(p) for p in extra[:5]) + (f" and {len(extra) - 5} more" if len(extra) > 5 else "")
+    return (f"{len(extra)} right image(s) in {where} have no left image: {shown}; left and right images are "
+            f"paired by {PAIR_NAMING}: remove the extra files or add their left images")
+
+
 def _by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
     """stem -> file for the files of ``folder`` with one of ``suffixes``; duplicates are an error."""
     out: dict[str, Path] = {}
@@ -133,6 +146,9 @@ class FolderDataset(PairListDataset):
             left = unmatched_left(list(lefts.values()), list(rights.values()))
             raise FileFormatError(f"folder: left image {left} has no right image in {base / 'right'}; "
                                   f"left and right images are paired by {PAIR_NAMING}")
+        extra = unmatched_right(matched, list(rights.values())) if split is None else []
+        if extra:
+            raise FileFormatError("folder: " + unmatched_error(extra, str(base / "right")))
         for name, left, right in matched:
             disp = self._label(disps, (left.stem, name), left, base / "disp")
             nocc = self._label(noccs, (left.stem, name), left, base / "nocc")
