@@ -422,6 +422,8 @@ def test_real_preset_self_trains_with_anchors_at_two_scales(tmp_path, capsys):
     meta = read_checkpoint_metadata(out / "best_student.safetensors")
     cfg = meta["extra"]["selftrain_config"]
     assert [d["kwargs"]["scale"] for d in cfg["data"]["datasets"]] == [0.25, 0.125] and cfg["anchor"]["method"] == "sgbm"
+    assert meta["extra"]["predict_scale"] == 0.25  # the largest scale self-trained at: predict's default
+    assert "at --scale 0.25 by default" in capsys.readouterr().out  # the run's last line names it too
     step = [r for r in map(json.loads, open(out / "log.jsonl")) if r.get("step") == 1 and "loss" in r]
     assert step and 0 < step[0]["anchor_frac"] <= 1
 

@@ -78,10 +78,14 @@ def test_cli_scale_round_trip_on_a_real_pair(tmp_path, capsys):
     assert np.mean(np.abs(io.read_pfm(tmp_path / "full" / f"{PAIR}.pfm") - disp)) > 0.5
 
 
-def _selftrained_checkpoint(path, *, scale, init="raft_stereo_tiny-synth", extra=None):
+def _selftrained_checkpoint(path, *, scale, init="raft_stereo_tiny-synth", extra=None, grouped=False):
+    """A checkpoint whose metadata says it was self-trained on a folder at ``scale`` (a list:
+    one dataset per scale), in the flat config layout of earlier versions or ``grouped``."""
     torch.manual_seed(0)
-    spec = {"name": "folder", "kwargs": {"root": "somewhere", "scale": scale}, "weight": 1.0}
-    meta = {"selftrain_config": {"init": init, "datasets": [spec]}, **(extra or {})}
+    specs = [{"name": "folder", "kwargs": {"root": "somewhere", "scale": s}, "weight": 1.0}
+             for s in (scale if isinstance(scale, list) else [scale])]
+    cfg = {"init": init, "data": {"datasets": specs}} if grouped else {"init": init, "datasets": specs}
+    meta = {"selftrain_config": cfg, **(extra or {})}
     save_checkpoint(path, load_checkpoint("raft_stereo_tiny-synth"), step=3, extra=meta)
     return path
 
@@ -108,11 +112,52 @@ def test_predict_uses_the_checkpoint_train_scale_and_says_so(tmp_path, capsys):
     args = ["predict", "-c", str(ck), "--left", str(lpath), "--right", str(rpath), "--iters", "2", "--threads", "1"]
     assert main(args + ["--out", str(tmp_path / "default")]) == 0
     out = capsys.readouterr().out
-    assert "using --scale 0.5" in out and "train_scale" in out
+    assert "using --scale 0.5" in out and "the scale it was self-trained at (train_scale" in out
     assert main(args + ["--out", str(tmp_path / "explicit"), "--scale", "0.5"]) == 0
     assert "using --scale" not in capsys.readouterr().out
     np.testing.assert_array_equal(io.read_pfm(tmp_path / "default" / f"{PAIR}.pfm"),
                                   io.read_pfm(tmp_path / "explicit" / f"{PAIR}.pfm"))
+
+
+def test_a_checkpoint_self_trained_at_several_scales_predicts_at_the_largest_by_default(tmp_path, capsys):
+    """predict without --scale runs a checkpoint self-trained at 1 and 1.5 at 1.5 (the recorded
+    predict_scale, or the largest of its scales when an older checkpoint did not record it) and
+    says so; evaluate does the same relative to --data scale; export records it in the file."""
+    from cststereo.models.checkpoint import predict_scale
+
+    lpath, rpath = REAL / "left" / f"{PAIR}.png", REAL / "right" / f"{PAIR}.png"
+    old = _selftrained_checkpoint(tmp_path / "old.safetensors", scale=[1.0, 1.5])
+    new = _selftrained_checkpoint(tmp_path / "new.safetensors", scale=[1.0, 1.5], grouped=True,
+                                  extra={"predict_scale": 1.5})
+    assert predict_scale(read_checkpoint_metadata(old))[0] == 1.5
+    assert predict_scale(read_checkpoint_metadata(new)) == (1.5, "the prediction scale recorded in its metadata")
+    assert predict_scale(read_checkpoint_metadata("raft_stereo_tiny-synth")) is None
+    args = ["predict", "--left", str(lpath), "--right", str(rpath), "--iters", "2", "--threads", "1"]
+    for ck in (old, new):
+        assert main(args + ["-c", str(ck), "--out", str(tmp_path / ck.stem)]) == 0
+        assert "using --scale 1.5" in capsys.readouterr().out
+    assert main(args + ["-c", str(new), "--out", str(tmp_path / "explicit"), "--scale", "1.5"]) == 0
+    at1 = tmp_path / "at1"
+    assert main(args + ["-c", str(new), "--out", str(at1), "--scale", "1"]) == 0
+    got = io.read_pfm(tmp_path / "new" / f"{PAIR}.pfm")
+    np.testing.assert_allclose(got, io.read_pfm(tmp_path / "explicit" / f"{PAIR}.pfm"), atol=1e-4, rtol=0)
+    assert np.abs(got - io.read_pfm(at1 / f"{PAIR}.pfm")).mean() > 0.05  # the scale reached the model
+    # evaluate: at --data scale=0.5 the files' 1.5 is 3x these images
+    from cststereo.data.synthetic import write_dataset
+
+    write_dataset(tmp_path / "pairs", "source", n=1, size=(64, 128), seed=0, progress=False)
+    capsys.readouterr()
+    assert main(["evaluate", "-c", str(new), "--dataset", "folder", "--root", str(tmp_path / "pairs"), "--data",
+                 "scale=0.5", "--iters", "2", "--out", str(tmp_path / "ev"), "--no-progress", "--threads", "1"]) == 0
+    assert "using --scale 3 for" in capsys.readouterr().out
+    assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["scale"] == 3.0
+    pytest.importorskip("onnx")
+    from cststereo.engine.export import read_metadata
+
+    assert main(["export", "-c", str(new), "--format", "torchscript", "--size", "64x96", "--out",
+                 str(tmp_path / "m.pt"), "--iters", "2", "--no-verify"]) == 0
+    out = capsys.readouterr().out
+    assert read_metadata(tmp_path / "m.pt")["predict_scale"] == 1.5 and "meant to predict at scale 1.5" in out
 
 
 def test_warning_names_the_share_beyond_the_trained_range(tmp_path, capsys):

@@ -275,16 +275,35 @@ def add_scale_arg(p: argparse.ArgumentParser, effect: str, many: bool = False) -
 
 
 def checkpoint_facts(checkpoint: str) -> dict:
-    """What a checkpoint's metadata says about how it was trained: ``train_scale`` (or None) and
+    """What a checkpoint's metadata says about how it was trained: ``train_scale`` (or None),
+    ``predict_scale`` ((scale, why) the checkpoint is meant to predict at, or None) and
     ``disp_range`` ((lo, hi, what) px at the working scale, or None). Never raises: a checkpoint
     without metadata (or one that cannot be read here) gives Nones."""
-    from cststereo.models.checkpoint import read_checkpoint_metadata, train_scale, trained_disp_range
+    from cststereo.models.checkpoint import predict_scale, read_checkpoint_metadata, train_scale, trained_disp_range
 
     try:
         meta = read_checkpoint_metadata(checkpoint)
     except Exception:  # load_model reports an unreadable checkpoint; these facts are optional
-        return {"train_scale": None, "disp_range": None}
-    return {"train_scale": train_scale(meta), "disp_range": trained_disp_range(meta)}
+        return {"train_scale": None, "predict_scale": None, "disp_range": None}
+    return {"train_scale": train_scale(meta), "predict_scale": predict_scale(meta),
+            "disp_range": trained_disp_range(meta)}
+
+
+def default_scale(args, facts: dict, command: str, images_scale: float = 1.0) -> float:
+    """``--scale`` when given, else the scale the checkpoint is meant to predict at (said on
+    stdout, with why), else 1. ``images_scale``: the images are already the files resized by it
+    (a dataset's ``scale`` option), so the network runs them at ``predict_scale / images_scale``."""
+    if args.scale is not None:
+        return float(args.scale)
+    if facts.get("predict_scale") is not None:
+        meant, why = facts["predict_scale"]
+        scale = meant / images_scale
+        if scale != 1:
+            of = "" if images_scale == 1 else f" (the files at {meant:g}; these images are at {images_scale:g})"
+            print(f"cststereo {command}: using --scale {scale:g} for {args.checkpoint}: {why}{of}; give "
+                  "--scale to choose another")
+        return scale
+    return 1.0
 
 
 def fmt_size(h: int, w: int) -> str:

@@ -42,7 +42,8 @@ def add_arguments(p) -> None:
     add_model_args(p, required=False)
     add_scale_arg(p, "the prediction is resized back and scored at the dataset's size in its pixels "
                      "(--data scale=S instead resizes the ground truth too and scores at the reduced size); "
-                     "default 1")
+                     "default: the prediction scale a self-trained checkpoint records (relative to the "
+                     "files: divided by --data scale), said when used, else 1")
     p.add_argument("--dataset", default=None,
                    help="registered dataset: " + ", ".join(DATASET_NAMES) + " (folder: --root DIR with left/, "
                         "right/, disp/, paired by name; pairs: files, --data left=L.png --data right=R.png "
@@ -83,8 +84,8 @@ def run(args) -> int:
 
     import sys
 
-    from cststereo.commands._common import (beyond_range_warning, checkpoint_facts, load_model, setup_runtime,
-                                            write_json)
+    from cststereo.commands._common import (beyond_range_warning, checkpoint_facts, default_scale, load_model,
+                                            setup_runtime, write_json)
     from cststereo.config import parse_overrides
     from cststereo.data.registry import build_dataset
     from cststereo.engine.evaluate import evaluate, format_table
@@ -110,10 +111,12 @@ def run(args) -> int:
     dataset = build_dataset(args.dataset, **kwargs)
     model = load_model(args)
     facts = checkpoint_facts(args.checkpoint)
-    scale = 1.0 if args.scale is None else args.scale
-    if facts["train_scale"] is not None and facts["train_scale"] != scale:
-        print(f"cststereo evaluate: note: {args.checkpoint} was self-trained at scale {facts['train_scale']:g} "
-              f"(train_scale in its metadata); this evaluation uses --scale {scale:g}", file=sys.stderr)
+    images_scale = float(kwargs.get("scale", 1.0)) if "scale" in kwargs else 1.0
+    scale = default_scale(args, facts, "evaluate", images_scale)
+    meant = facts["predict_scale"]
+    if meant is not None and abs(meant[0] / images_scale - scale) > 1e-9:
+        print(f"cststereo evaluate: note: {args.checkpoint} is meant to predict at scale {meant[0]:g} of the "
+              f"files ({meant[1]}); this evaluation uses --scale {scale:g}", file=sys.stderr)
     benchmark = None if args.benchmark == "plain" else args.benchmark
     rng = facts["disp_range"]
     result = evaluate(model, dataset, iters=args.iters, benchmark=benchmark, max_disp=args.max_disp,

@@ -53,7 +53,7 @@ def run(args) -> int:
     import os
     import time
 
-    from cststereo.commands._common import load_model, setup_runtime
+    from cststereo.commands._common import checkpoint_facts, load_model, setup_runtime
     from cststereo.engine.export import ExportedModel, InferenceGraph, compare_with_model, export_graph, parse_size
     from cststereo.errors import ConfigError
 
@@ -67,13 +67,20 @@ def run(args) -> int:
         require("onnx", "onnxruntime")
     model = load_model(args)
     graph = InferenceGraph(model, height, width, iters=args.iters, confidence=args.confidence)
+    meant = checkpoint_facts(args.checkpoint)["predict_scale"]
+    extra = {} if meant is None else {"predict_scale": meant[0], "predict_scale_source": meant[1]}
     t0 = time.perf_counter()
-    meta = export_graph(graph, args.out, args.format, quantize=args.quantize)
+    meta = export_graph(graph, args.out, args.format, quantize=args.quantize, extra=extra)
     seconds = time.perf_counter() - t0
     quant = ", int8 dynamic quantisation" if args.quantize != "none" else ""
     print(f"wrote {args.out} ({os.path.getsize(args.out) / 2**20:.1f} MiB, {args.format}{quant}) in {seconds:.1f} s: "
           f"{meta['model']}, {graph.iters} iterations, inputs left/right B,3,{height},{width} "
           f"(H={height}, W={width} fixed, batch B dynamic), outputs {', '.join(graph.output_names)}")
+    if meant is not None and meant[0] != 1:
+        print(f"{args.checkpoint} is meant to predict at scale {meant[0]:g} ({meant[1]}; recorded as predict_scale "
+              f"in the file's metadata): give the exported graph the pair resized by {meant[0]:g}, i.e. this "
+              f"{height}x{width} (HxW) export serves pairs of about {height / meant[0]:.0f}x{width / meant[0]:.0f}, "
+              f"and divide its disparity by {meant[0]:g}")
     if not args.no_verify:
         runner = "onnxruntime (CPU)" if args.format == "onnx" else "torch.jit"
         diff = compare_with_model(graph, ExportedModel(args.out, threads=args.threads))

@@ -16,8 +16,8 @@ a network error) are written as 0 in the PFM, PNG and KITTI outputs; the line pr
 pair says how many pixels were clamped. Sizes are printed as HxW (height x width).
 
 --scale S runs the network on the pair resized by S; the outputs are at the input size with
-disparities in input pixels. Without --scale a self-trained checkpoint's train_scale is used
-(a line says so), else 1. A warning gives the share of pixels whose disparity (at the
+disparities in input pixels. Without --scale a self-trained checkpoint's recorded prediction
+scale is used (the largest scale it was self-trained at; a line says so), else 1. A warning gives the share of pixels whose disparity (at the
 network's working scale) lies above the range the model was trained on, where known.
 
 --fuse-sgbm (needs opencv-python-headless) keeps OpenCV SGBM's disparity wherever its left-right
@@ -88,7 +88,7 @@ def add_arguments(p) -> None:
                         "keeping the network's elsewhere: a hybrid, not the paper's (measured in "
                         "docs/anchors.md); needs opencv-python-headless; confidence maps stay the network's")
     add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
-                     "train_scale of a self-trained checkpoint, said when used, else 1)")
+                     "prediction scale a self-trained checkpoint records, said when used, else 1)")
     g = p.add_argument_group("depth and point clouds (see 'Depth' above)")
     g.add_argument("--calib", default=None, metavar="FILE",
                    help="calibration: Middlebury/ETH3D calib.txt, KITTI calib_cam_to_cam.txt or a P2:/P3: file, "
@@ -148,8 +148,8 @@ def run(args) -> int:
     from tqdm.auto import tqdm
 
     from cststereo import io
-    from cststereo.commands._common import (beyond_range_warning, checkpoint_facts, fmt_size, load_model,
-                                            setup_runtime)
+    from cststereo.commands._common import (beyond_range_warning, checkpoint_facts, default_scale, fmt_size,
+                                            load_model, setup_runtime)
     from cststereo.resize import scaled_size
     from cststereo.errors import ConfigError, CSTStereoError, InputError
 
@@ -173,14 +173,7 @@ def run(args) -> int:
         print("cststereo predict: --compile: the first pair (and each new size) includes the compile time",
               file=sys.stderr)
     facts = checkpoint_facts(args.checkpoint)
-    if args.scale is not None:
-        scale = args.scale
-    elif facts["train_scale"] is not None:
-        scale = facts["train_scale"]
-        print(f"cststereo predict: using --scale {scale:g}, the scale {args.checkpoint} was self-trained at "
-              "(train_scale in its metadata); give --scale to choose another")
-    else:
-        scale = 1.0
+    scale = default_scale(args, facts, "predict")
     rng = facts["disp_range"]
     out = Path(args.out)
     if out.exists() and not out.is_dir():

@@ -100,8 +100,8 @@ def add_arguments(p) -> None:
     add_scale_arg(p, "sets the scale option of the unlabelled datasets (as --data scale=S); the "
                      "checkpoints remember it (train_scale) and predict then uses it by default. "
                      "Several values (--scale 0.5 1) self-train on the images at each scale, one "
-                     "dataset per scale with equal weight (the checkpoints then record no single "
-                     "train_scale: predict uses 1 unless given --scale)", many=True)
+                     "dataset per scale with equal weight (the checkpoints then record the largest as "
+                     "predict_scale, which predict, evaluate and export use by default)", many=True)
     p.add_argument("--skip-bad", action="store_true",
                    help="leave out the unlabelled pairs that cannot be read (each named on stderr and counted; "
                         "sets skip_bad=true on the datasets, kept in the run's config)")
@@ -272,6 +272,18 @@ def recommendation(out, cfg, end_step: int | None = None) -> str:
             head += "; it is the unchanged start (--init): no self-trained step scored better"
         elif step == last:
             head += " (the last step)"
-        return f"{head}. student.safetensors is the last step; {teacher}."
+        return f"{head}{_scale_note(cfg)}. student.safetensors is the last step; {teacher}."
     return (f"use: {out / 'student.safetensors'}: the self-trained student of the last step (no checkpoint "
             f"selection was saved); {teacher}.")
+
+
+def _scale_note(cfg) -> str:
+    """How predict / evaluate / export run the run's checkpoints by default (their predict_scale)."""
+    from cststereo.config import to_dict
+    from cststereo.engine.selftrain import recorded_predict_scale
+
+    scale = recorded_predict_scale({"selftrain_config": to_dict(cfg)}).get("predict_scale")
+    if scale is None or scale == 1:
+        return ""
+    return (f"; predict, evaluate and export use it at --scale {scale:g} by default (the largest scale it "
+            "self-trained at, recorded as predict_scale)")

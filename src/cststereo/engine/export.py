@@ -163,8 +163,9 @@ def _quiet():
 
 
 def export_graph(graph: InferenceGraph, path: str | Path, fmt: str, *, quantize: str = "none",
-                 opset: int = ONNX_OPSET) -> dict[str, Any]:
-    """Write ``graph`` as ``fmt`` (onnx / torchscript) to ``path``; returns the metadata written.
+                 opset: int = ONNX_OPSET, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write ``graph`` as ``fmt`` (onnx / torchscript) to ``path``; returns the metadata written
+    (``extra``: more entries, e.g. the checkpoint's ``predict_scale``).
 
     ``quantize="int8"`` (onnx only): onnxruntime's dynamic int8 quantisation of the weights of
     every Conv and MatMul (activations quantised per batch at run time), written to ``path``.
@@ -179,7 +180,7 @@ def export_graph(graph: InferenceGraph, path: str | Path, fmt: str, *, quantize:
         require("onnx", "onnxruntime")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {**graph.metadata(), "format": fmt, "quantize": quantize}
+    meta = {**graph.metadata(), "format": fmt, "quantize": quantize, **(extra or {})}
     example = graph.example_inputs()
     with _quiet(), torch.no_grad():
         if fmt == "torchscript":

@@ -189,6 +189,16 @@ class SelfTrainStep:
         return loss, logs
 
 
+def recorded_predict_scale(meta: dict[str, Any]) -> dict[str, float]:
+    """``{"predict_scale": s}`` for a run's checkpoints: the largest scale its unlabelled images are
+    self-trained at (where the recipes' students measured best, docs/recipes.md), which predict,
+    evaluate and export then use by default; {} when its datasets have no scale."""
+    from cststereo.models.checkpoint import dataset_scales
+
+    scales = dataset_scales({"extra": meta})
+    return {"predict_scale": max(scales)} if scales else {}
+
+
 def _pool(specs, cfg: SelfTrainConfig, labels: bool, batch: int, salt: int) -> StepBatches | None:
     if not specs or batch <= 0:
         return None
@@ -255,6 +265,7 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     val_ds = data.val_dataset.build() if data.val_dataset is not None and dist.is_main else None
     paths = {"student": out / "student.safetensors", "teacher": out / "teacher.safetensors"}
     meta = {"selftrain_config": to_dict(cfg)}
+    meta.update(recorded_predict_scale(meta))
     teacher_val: dict[str, Any] = {}  # the teacher's validation metrics and the version they are of
 
     def checkpoint(tr, step):

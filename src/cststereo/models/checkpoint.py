@@ -192,27 +192,55 @@ def train_scale(meta: Mapping[str, Any] | None) -> float | None:
     extra = (meta or {}).get("extra") or {}
     if isinstance(extra.get("train_scale"), (int, float)):
         return float(extra["train_scale"])
-    cfg = extra.get("selftrain_config")
+    scales = set(dataset_scales(meta) or ())
+    return scales.pop() if len(scales) == 1 else None
+
+
+def dataset_scales(meta: Mapping[str, Any] | None) -> list[float] | None:
+    """The ``scale`` of each unlabelled dataset of a self-trained checkpoint that has the option (1
+    for a reader that takes a scale and was given none), or None when unknown."""
+    cfg = ((meta or {}).get("extra") or {}).get("selftrain_config")
     if not isinstance(cfg, Mapping):
         return None
     from cststereo.data.registry import dataset_options
 
-    scales = set()
     data = cfg.get("data") if isinstance(cfg.get("data"), Mapping) else cfg
+    out = []
     for spec in data.get("datasets") or ():
         if not isinstance(spec, Mapping):
             return None
         kw = spec.get("kwargs") or {}
         if isinstance(kw.get("scale"), (int, float)):
-            scales.add(float(kw["scale"]))
+            out.append(float(kw["scale"]))
             continue
         try:
             takes_scale = "scale" in dataset_options(str(spec.get("name")))
         except KeyError:
             return None
         if takes_scale:
-            scales.add(1.0)
-    return scales.pop() if len(scales) == 1 else None
+            out.append(1.0)
+    return out or None
+
+
+def predict_scale(meta: Mapping[str, Any] | None) -> tuple[float, str] | None:
+    """(the scale a checkpoint is meant to predict at, why), or None (then 1).
+
+    ``extra["predict_scale"]`` when recorded (self-training records it: the largest scale its
+    unlabelled images were self-trained at, where its students measured best, docs/recipes.md);
+    else the scale it was trained at (:func:`train_scale`), else the largest of its unlabelled
+    datasets' scales (checkpoints self-trained at several scales before it was recorded)."""
+    extra = (meta or {}).get("extra") or {}
+    s = extra.get("predict_scale")
+    if isinstance(s, (int, float)) and not isinstance(s, bool) and s > 0:
+        return float(s), "the prediction scale recorded in its metadata"
+    single = train_scale(meta)
+    if single is not None:
+        return single, "the scale it was self-trained at (train_scale in its metadata)"
+    scales = dataset_scales(meta)
+    if scales:
+        return max(scales), (f"the largest of the scales it was self-trained at "
+                             f"({', '.join(f'{x:g}' for x in sorted(set(scales)))})")
+    return None
 
 
 def trained_disp_range(meta: Mapping[str, Any] | None, _depth: int = 0) -> tuple[float, float, str] | None:
