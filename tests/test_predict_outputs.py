@@ -1,5 +1,7 @@
 """predict's outputs explain themselves: a colour bar with units and range, one colour range per
 run (--vmax), confidence PNGs that say what white means, negative disparities written as 0."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -172,3 +174,45 @@ def test_fuse_sgbm_without_opencv_is_a_clear_error_before_any_output(pairs, caps
     assert _predict(pairs, pairs / "no_cv", "--fuse-sgbm") != 0
     assert "--fuse-sgbm needs OpenCV: pip install opencv-python-headless" in capsys.readouterr().err
     assert not (pairs / "no_cv").exists()
+
+
+@pytest.mark.skipif(not __import__("cststereo.baselines").baselines.have_opencv(),
+                    reason="opencv-python-headless is not installed")
+def test_predict_with_sgbm_writes_the_outputs_of_a_network(tmp_path, capsys):
+    """``-c sgbm``: OpenCV SGBM's disparity (holes filled) in the same files as a network's, equal
+    to cv2's own output on the images; --confidence writes where its left-right check passed;
+    options meant for a network are refused."""
+    import cv2
+
+    from cststereo.baselines import fill_holes
+
+    real = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+    lpath, rpath = real / "left" / "mb2001_tsukuba.png", real / "right" / "mb2001_tsukuba.png"
+    out = tmp_path / "sgbm"
+    assert main(["predict", "-c", "sgbm", "--left", str(lpath), "--right", str(rpath), "--out", str(out),
+                 "--max-disp", "30", "--confidence", "--kitti", "--no-progress"]) == 0
+    assert "SGBM searched up to 30 px" in capsys.readouterr().out
+    got = io.read_pfm(out / "mb2001_tsukuba.pfm")
+    # an independent run of OpenCV on the files: numDisparities 30 * 1.1 -> 48, block 5
+    left, right = (io.read_image(p) for p in (lpath, rpath))
+    m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=48, blockSize=5, P1=8 * 3 * 25, P2=32 * 3 * 25,
+                              disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                              mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    raw = m.compute(np.ascontiguousarray(left[..., ::-1]), np.ascontiguousarray(right[..., ::-1])) / 16.0
+    np.testing.assert_array_equal(got, fill_holes(raw.astype(np.float32)))
+    checked = io.read_pfm(out / "mb2001_tsukuba_checked.pfm")
+    np.testing.assert_array_equal(checked, (raw > 0).astype(np.float32))
+    assert 0.5 < checked.mean() < 1 and (out / "mb2001_tsukuba.png").exists()
+    assert (out / "mb2001_tsukuba_kitti.png").exists() and (out / "mb2001_tsukuba_checked.png").exists()
+    # at --scale 0.5 the disparity comes back at the input size in input pixels
+    assert main(["predict", "-c", "sgbm", "--left", str(lpath), "--right", str(rpath), "--out",
+                 str(tmp_path / "half"), "--max-disp", "30", "--scale", "0.5", "--no-progress"]) == 0
+    half = io.read_pfm(tmp_path / "half" / "mb2001_tsukuba.pfm")
+    assert half.shape == got.shape and abs(np.median(half) - np.median(got)) < 0.15 * np.median(got)
+    for extra, msg in ((["--fuse-sgbm"], "--fuse-sgbm is for a network"), (["--iters", "3"], "--iters is for a network")):
+        assert main(["predict", "-c", "sgbm", "--left", str(lpath), "--right", str(rpath), "--out",
+                     str(tmp_path / "x"), *extra]) == 1
+        assert msg in capsys.readouterr().err
+    assert main(["predict", "-c", "raft_stereo_tiny-synth", "--left", str(lpath), "--right", str(rpath), "--out",
+                 str(tmp_path / "y"), "--max-disp", "30"]) == 1
+    assert "--max-disp is SGBM's search range" in capsys.readouterr().err

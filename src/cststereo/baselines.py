@@ -139,22 +139,38 @@ def fuse_sgbm(disp: np.ndarray, left, right, max_disp: float | None = None) -> t
     return np.where(took, checked, disp).astype(np.float32), took
 
 
-def sgbm_at_scale(sample, scale: float, max_disp: float | None = None) -> np.ndarray:
-    """:func:`sgbm_sample` run on the views resized by ``scale`` (the range, in the sample's
-    pixels, scaled with them), its disparity resized back to the sample's size in the sample's
-    pixels (like ``evaluate --scale``); ``scale`` 1 is :func:`sgbm_sample` itself."""
+def sgbm_predict(left, right, max_disp: float, scale: float = 1.0, *, uniqueness: int = 10
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """SGBM as a stereo method of its own (``cststereo predict -c sgbm``): views 3,H,W (0..255),
+    run on the views resized by ``scale`` with the range ``max_disp`` (px of these views) scaled
+    with them. Returns (disparity H,W float32 px of these views, every pixel filled as in
+    :func:`sgbm_disparity`; H,W bool: where SGBM's left-right-checked match was kept, not filled)."""
     import torch
 
     from cststereo.resize import resize_disparity, resize_view, scaled_size
 
+    h, w = left.shape[-2:]
+    size = scaled_size(h, w, scale)
+    if size != (h, w):
+        left, right = (resize_view(v[None].float(), size)[0] for v in (left, right))
+    raw = sgbm_views(left, right, max_disp * size[1] / w, fill=False, uniqueness=uniqueness)
+    filled, checked = fill_holes(raw), np.isfinite(raw)
+    if size != (h, w):
+        filled = resize_disparity(torch.from_numpy(filled)[None, None], h, w)[0, 0].numpy()
+        rows = np.minimum((np.arange(h) * size[0]) // h, size[0] - 1)
+        cols = np.minimum((np.arange(w) * size[1]) // w, size[1] - 1)
+        checked = checked[rows[:, None], cols[None, :]]
+    return filled.astype(np.float32), checked
+
+
+def sgbm_at_scale(sample, scale: float, max_disp: float | None = None) -> np.ndarray:
+    """:func:`sgbm_sample` run on the views resized by ``scale`` (the range, in the sample's
+    pixels, scaled with them), its disparity resized back to the sample's size in the sample's
+    pixels (like ``evaluate --scale``); ``scale`` 1 is :func:`sgbm_sample` itself."""
     if scale == 1:
         return sgbm_sample(sample, max_disp)
-    h, w = sample.left.shape[-2:]
-    size = scaled_size(h, w, scale)
     rng = _gt_range(sample) if max_disp is None else max_disp
-    left, right = (resize_view(v[None], size)[0] for v in (sample.left, sample.right))
-    disp = sgbm_views(left, right, rng * size[1] / w)
-    return resize_disparity(torch.from_numpy(disp)[None, None], h, w)[0, 0].numpy()
+    return sgbm_predict(sample.left, sample.right, rng, scale)[0]
 
 
 def evaluate_sgbm(dataset, scale: float = 1.0) -> dict:

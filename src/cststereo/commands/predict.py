@@ -24,6 +24,12 @@ network's working scale) lies above the range the model was trained on, where kn
 check passes and the network's elsewhere: on real scenes SGBM is the more accurate where it
 matches and the self-trained students are in its holes (docs/anchors.md).
 
+-c sgbm runs OpenCV SGBM (3-way, block 5; needs opencv-python-headless) instead of a network and
+writes the same outputs (PFM, PNG, --kitti, depth and --ply), so its disparity can be compared
+with a network's on pairs without ground truth: SGBM searches up to --max-disp px (default a
+quarter of the image width), its holes are filled from the background side, and --confidence
+writes <name>_checked (1 where its left-right check passed, 0 where the value was filled).
+
 --left/--right take a file each, a folder each or quoted globs; pairs are matched by name: the
 same file stem, or stems that differ only in _L/_R, left/right, im0/im1 or view1/view5.
 A pair that cannot be read (damaged file, sizes that differ) is an error and the outputs of
@@ -48,6 +54,7 @@ Examples:
   cststereo predict -c raft_stereo_tiny-synth --left my_pairs/left --right my_pairs/right --out pred_half --scale 0.5 --confidence
   cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred_depth --calib calib.txt --ply --min-confidence 0.5
   cststereo predict -c raft_stereo_tiny-synth --left im0.png --right im1.png --out pred_depth --focal 721.5 --baseline 0.54
+  cststereo predict -c sgbm --left my_pairs/left --right my_pairs/right --out pred_sgbm --max-disp 128 --confidence
   cststereo predict -c raftstereo-middlebury.pth --model raft_stereo --left im0.png --right im1.png --out pred_f --corr alt
 """
 
@@ -67,7 +74,8 @@ def add_arguments(p) -> None:
                    help="upper end of the colour range in px (default: the largest disparity of the run, "
                         "shared by all its PNGs)")
     p.add_argument("--confidence", action="store_true",
-                   help="also write the w_rc, w_ic and w_soft confidence maps (PFM + PNG)")
+                   help="also write the w_rc, w_ic and w_soft confidence maps (PFM + PNG); with -c sgbm the "
+                        "map 'checked' (1 where SGBM's left-right check passed)")
     p.add_argument("--scales", default="1.5,1,0.75", help="teacher scales for --confidence (default 1.5,1,0.75)")
     p.add_argument("--corr", choices=("reg", "alt"), default=None,
                    help="RAFT-Stereo correlation backend (same weights, same results up to rounding): reg = "
@@ -87,6 +95,9 @@ def add_arguments(p) -> None:
                         "passes (searched up to 1.25x the network's 99th percentile; no label read), "
                         "keeping the network's elsewhere: a hybrid, not the paper's (measured in "
                         "docs/anchors.md); needs opencv-python-headless; confidence maps stay the network's")
+    p.add_argument("--max-disp", type=float, default=None, metavar="D",
+                   help="with -c sgbm: SGBM's search range in px of the input images (default: a quarter of "
+                        "each image's width)")
     add_scale_arg(p, "outputs are at the input size with disparities in input pixels (default: the "
                      "prediction scale a self-trained checkpoint records, said when used, else 1)")
     g = p.add_argument_group("depth and point clouds (see 'Depth' above)")
@@ -160,9 +171,14 @@ def run(args) -> int:
         require_opencv("--fuse-sgbm")
     if args.vmax is not None and not args.vmax > 0:
         raise ConfigError(f"--vmax must be > 0 (px), got {args.vmax:g}")
+    sgbm = args.checkpoint.lower() == "sgbm"
+    if sgbm:
+        _check_sgbm_args(args)
+    elif args.max_disp is not None:
+        raise ConfigError("--max-disp is SGBM's search range: it goes with -c sgbm")
     pairs = _pairs(args.left, args.right)
     calib_of = _calibration_source(args)
-    model = load_model(args)
+    model = None if sgbm else load_model(args)
     if args.corr is not None:
         set_corr(model, args.corr)
     if not (args.confidence or args.ply or args.min_confidence is not None) and hasattr(model, "keep_iters"):
@@ -172,7 +188,7 @@ def run(args) -> int:
         model = torch.compile(model, dynamic=False)
         print("cststereo predict: --compile: the first pair (and each new size) includes the compile time",
               file=sys.stderr)
-    facts = checkpoint_facts(args.checkpoint)
+    facts = {"predict_scale": None, "disp_range": None} if sgbm else checkpoint_facts(args.checkpoint)
     scale = default_scale(args, facts, "predict")
     rng = facts["disp_range"]
     out = Path(args.out)
@@ -190,7 +206,10 @@ def run(args) -> int:
             try:
                 left, right = _read_pair(lpath, rpath, device)
                 t0 = time.perf_counter()
-                res = _predict(model, left, right, args.iters, scale)
+                if sgbm:
+                    res = _sgbm(left, right, args.max_disp, scale)
+                else:
+                    res = _predict(model, left, right, args.iters, scale)
             except (CSTStereoError, OSError) as exc:
                 if not args.skip_bad:
                     raise
@@ -221,7 +240,12 @@ def run(args) -> int:
                 written.append(out / f"{name}_kitti.png")
                 io.write_kitti_disparity(written[-1], disp)
             conf = None
-            if args.confidence or args.ply or args.min_confidence is not None:
+            if sgbm and (args.confidence or args.ply or args.min_confidence is not None):
+                conf = {"checked": res.aux["checked"]}  # 1 where SGBM's left-right check passed
+                if args.confidence:
+                    written += [out / f"{name}_checked.{e}" for e in ("pfm", "png")]
+                    _write_confidence(conf, out, name)
+            elif args.confidence or args.ply or args.min_confidence is not None:
                 conf = _confidence_maps(model, left, right, scales, args.iters, scale)
                 if args.confidence:
                     written += [out / f"{name}_{k}.{e}" for k in conf for e in ("pfm", "png")]
@@ -229,6 +253,8 @@ def run(args) -> int:
             H, W = disp.shape
             at = "" if scale == 1 else f", network at {fmt_size(*scaled_size(H, W, scale))} (--scale {scale:g})"
             neg = f" ({n_neg} negative pixels written as 0)" if n_neg else ""
+            if sgbm:
+                fused = f", SGBM searched up to {res.aux['max_disp']:.0f} px, {100 * res.aux['checked'].mean():.0f} % checked"
             print(f"{lpath}: {fmt_size(H, W)}{at}, disparity {lo:.2f}..{hi:.2f} px{neg}{fused}, {times[-1]:.2f} s")
             if calib_of is not None:
                 written += [out / f"{name}_depth.pfm", out / f"{name}_depth_mm.png", out / f"{name}.ply"]
@@ -254,6 +280,35 @@ def run(args) -> int:
     if msg:
         print(msg, file=sys.stderr)
     return 0
+
+
+def _check_sgbm_args(args) -> None:
+    """``-c sgbm``: OpenCV is there and no option meant for a network is given."""
+    from cststereo.baselines import require_opencv
+    from cststereo.errors import ConfigError
+
+    require_opencv("-c sgbm")
+    for flag, given in (("--fuse-sgbm", args.fuse_sgbm), ("--compile", args.compile), ("--corr", args.corr),
+                        ("--model", args.model), ("--iters", args.iters)):
+        if given:
+            raise ConfigError(f"{flag} is for a network; -c sgbm runs OpenCV SGBM (its options: --max-disp, --scale)")
+    if args.max_disp is not None and not args.max_disp > 0:
+        raise ConfigError(f"--max-disp must be > 0 (px), got {args.max_disp:g}")
+
+
+def _sgbm(left, right, max_disp: float | None, scale: float):
+    """SGBM's disparity of one pair (1,3,H,W) as a network's output: ``disp`` 1,1,H,W and in ``aux``
+    the H,W float32 map ``checked`` (1 where its left-right check passed) and ``max_disp`` (px,
+    default a quarter of the width)."""
+    import torch
+
+    from cststereo.baselines import sgbm_predict
+    from cststereo.types import StereoOutput
+
+    rng = float(max_disp) if max_disp is not None else left.shape[-1] / 4.0
+    disp, checked = sgbm_predict(left[0].cpu(), right[0].cpu(), rng, scale)
+    d = torch.from_numpy(disp)[None, None]
+    return StereoOutput(disp=d, disp_iters=[d], aux={"checked": checked.astype("float32"), "max_disp": rng})
 
 
 def _read_pair(lpath: str, rpath: str, device):
@@ -354,7 +409,7 @@ def _write_depth(args, cal, disp, conf, left, out, name) -> None:
     from cststereo import io
     from cststereo.geometry import DEPTH_PNG_MAX_M, depth_from_disparity, point_cloud, write_depth_png, write_ply
 
-    w_soft = None if conf is None else conf["w_soft"]
+    w_soft = None if conf is None else conf.get("w_soft", conf.get("checked"))
     depth, known = depth_from_disparity(disp, cal, w_soft, args.min_confidence)
     io.write_pfm(out / f"{name}_depth.pfm", depth)
     far = write_depth_png(out / f"{name}_depth_mm.png", depth, known)
