@@ -121,3 +121,17 @@ def test_fuse_sgbm_takes_sgbm_where_it_checks_and_the_network_elsewhere():
     assert np.median(err) < 0.5
     with pytest.raises(InputError, match="differ in size"):
         baselines.fuse_sgbm(network[:-1], *views, 40.0)
+
+
+def test_sgbm_range_beyond_the_width_is_capped_below_it():
+    """A search range wider than the image (OpenCV fails on it) is capped below the width."""
+    pytest.importorskip("cv2")
+    from cststereo.baselines import sgbm_disparity
+
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (40, 70, 3), dtype=np.uint8)
+    right = np.roll(left, -5, axis=1)
+    d = sgbm_disparity(left, right, max_disp=500)
+    assert d.shape == (40, 70) and np.median(d[:, 20:60]) == pytest.approx(5, abs=0.5)
+    with pytest.raises(Exception, match="wider than 16 px"):
+        sgbm_disparity(left[:, :16], right[:, :16], max_disp=8)

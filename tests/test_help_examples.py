@@ -32,8 +32,11 @@ EXTRA = {
               ("--out runs/tiny --resume --set", ["--set", "steps=3", "--no-progress"]),
               ("--out runs/tiny --resume", [])],
     "selftrain": [("--preset", _SELF + ["--set", "select=last"]), ("", _SELF)],
+    "adapt": [("", ["--set", "steps=1", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=2",
+                    "--set", "filters.iters=2", "--set", "save_every=1", "--set", "select_images=1",
+                    "--train-scales", "1", "--predict-scale", "1", "--no-progress", "--threads", "1"])],
     "evaluate": [("", ["--iters", "2", "--no-progress"])],
-    "predict": [("", ["--iters", "2", "--no-progress"])],
+    "predict": [("-c sgbm", ["--no-progress"]), ("", ["--iters", "2", "--no-progress"])],
     "confidence": [("", ["--iters", "2", "--limit", "1", "--no-progress"])],
     "export": [("", ["--size", "64x96", "--iters", "2"])],
     # the demo examples run up to the engine; the --quick one must be the run of the quick_demo
@@ -41,7 +44,7 @@ EXTRA = {
     "demo": [("", ["--no-progress"])],
 }
 # each command's examples, in this order (dependencies first)
-ORDER = ("synth", "train", "selftrain", "evaluate", "predict", "confidence", "metrics", "export", "demo")
+ORDER = ("synth", "train", "selftrain", "adapt", "evaluate", "predict", "confidence", "metrics", "export", "demo")
 
 
 def help_examples(command: str) -> list[str]:
@@ -124,7 +127,7 @@ def scratch(tmp_path, monkeypatch):
 def test_every_command_has_examples_and_the_parser_finds_them():
     found = {c: help_examples(c) for c in COMMANDS}
     assert set(ORDER) == set(COMMANDS)
-    for c in ("train", "selftrain", "evaluate", "predict", "confidence", "demo"):
+    for c in ("adapt", "train", "selftrain", "evaluate", "predict", "confidence", "demo"):
         assert found[c], f"{c} --help has no examples"
     joined = help_examples("selftrain")[0]
     assert "--root my_pairs --out runs/cst" in joined  # continuation lines are joined

@@ -13,11 +13,11 @@ from cststereo.cli import main
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 QUICK = {
-    "predict": ["--iters", "2", "--no-progress"],
-    "selftrain": ["--set", "steps=2", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=2",
-                  "--set", "filters.iters=2", "--set", "ema_every=1", "--set", "save_every=1",
-                  "--set", "select_images=1", "--no-progress", "--threads", "1"],
-    "evaluate": ["--iters", "2", "--no-progress"],
+    "adapt": ["--set", "steps=2", "--set", "batch_size=1", "--set", "crop=[32,64]", "--set", "train_iters=2",
+              "--set", "filters.iters=2", "--set", "save_every=1", "--set", "selection.every=1",
+              "--set", "select_images=1", "--train-scales", "0.5", "--predict-scale", "0.5", "--budget", "10",
+              "--no-progress", "--threads", "1"],
+    "predict": ["--no-progress"],
 }
 
 
@@ -29,27 +29,29 @@ def quickstart_lines() -> list[str]:
 
 
 def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch, capsys):
+    import pytest
+
+    pytest.importorskip("cv2")  # adapt needs OpenCV (make installs it)
     from cststereo.data.synthetic import write_dataset
 
     write_dataset(tmp_path / "my_pairs", "source_wide", n=2, size=(128, 256), seed=2, progress=False)
     monkeypatch.chdir(tmp_path)
     lines = quickstart_lines()
-    assert [shlex.split(x)[1] for x in lines] == ["predict", "selftrain", "predict", "evaluate"]
+    assert [shlex.split(x)[1] for x in lines] == ["adapt", "predict"]
     for line in lines:
         argv = shlex.split(line)
         assert argv[0] == "cststereo"
         rc = main(argv[1:] + QUICK[argv[1]])
         assert rc == 0, (line, capsys.readouterr().err)
     out = capsys.readouterr().out
-    # the second predict takes the scale the checkpoint was self-trained at, and says so
-    assert "0.5" in out and "scale" in out
-    # the evaluation states its units, averaging and scale
-    assert "units: EPE and RMSE in px" in out and "averaging: per image" in out and "--scale 0.5" in out
-    for d in ("before", "after"):
-        pfm = sorted((tmp_path / d).glob("*.pfm"))
-        assert pfm, d
-        pred = io.read_pfm(pfm[0])
-        assert pred.shape == (128, 256) and np.isfinite(pred).all()
-    assert (tmp_path / "runs" / "mine" / "best_student.safetensors").exists()
-    best = json.loads((tmp_path / "runs" / "mine" / "best_student.json").read_text())
-    assert best["select"] == "unsupervised"
+    assert "choice: selective_igev_tiny-synth" in out and "report: adapted/report.html" in out
+    # predict takes the scale the student records, and says so; its map is the report's
+    assert "using --scale 0.5" in out
+    for d in ("adapted/student", "adapted/sgbm", "adapted/pretrained", "pred"):
+        pfm = sorted(p for p in (tmp_path / d).glob("*.pfm") if "_w_soft" not in p.name)
+        assert len(pfm) == 2, d
+        assert io.read_pfm(pfm[0]).shape == (128, 256) and np.isfinite(io.read_pfm(pfm[0])).all()
+    np.testing.assert_allclose(io.read_pfm(tmp_path / "pred" / "000000.pfm"),
+                               io.read_pfm(tmp_path / "adapted" / "student" / "000000.pfm"), atol=1e-4, rtol=0)
+    res = json.loads((tmp_path / "adapted" / "metrics.json").read_text())
+    assert res["choice"]["predict_scale"] == 0.5 and (tmp_path / "adapted" / "report.html").exists()

@@ -35,7 +35,7 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float, *, bloc
     """SGBM (3-way) disparity of the left view, H,W float32 px, positive.
 
     left, right: H,W,3 uint8 RGB. ``max_disp`` sets ``numDisparities`` (10 % margin, a multiple of
-    16); ``P1 = 8 * 3 * block**2``, ``P2 = 32 * 3 * block**2``, speckle window 100 (range 2),
+    16, below the image width); ``P1 = 8 * 3 * block**2``, ``P2 = 32 * 3 * block**2``, speckle window 100 (range 2),
     left-right check 1 px, uniqueness ratio ``uniqueness`` (OpenCV's ``uniquenessRatio``, %: a
     pixel is left invalid unless its best cost beats the second best, more than one disparity
     away, by that margin; larger: fewer, cleaner matches). With ``fill`` the pixels SGBM leaves
@@ -53,6 +53,10 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disp: float, *, bloc
     if not (isinstance(uniqueness, (int, np.integer)) and 0 <= uniqueness <= 100):
         raise InputError(f"SGBM: uniqueness is a whole percentage in 0..100, got {uniqueness!r}")
     ndisp = max(16, int(math.ceil(max_disp * 1.1 / 16.0)) * 16)
+    width = left.shape[1]
+    if width <= 16:
+        raise InputError(f"SGBM needs images wider than 16 px, got {width}")
+    ndisp = min(ndisp, (width - 1) // 16 * 16)  # no disparity reaches the width (OpenCV fails beyond it)
     sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=ndisp, blockSize=block,
                                  P1=8 * 3 * block ** 2, P2=32 * 3 * block ** 2, disp12MaxDiff=1,
                                  uniquenessRatio=int(uniqueness), speckleWindowSize=100, speckleRange=2,

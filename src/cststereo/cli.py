@@ -15,7 +15,7 @@ from cststereo import __version__
 from cststereo.errors import CSTStereoError
 
 # Order shown in --help. A command module that is absent is simply not offered.
-COMMANDS = ("demo", "synth", "train", "selftrain", "evaluate", "predict", "confidence", "metrics", "export")
+COMMANDS = ("adapt", "demo", "synth", "train", "selftrain", "evaluate", "predict", "confidence", "metrics", "export")
 
 
 def _load_commands():

@@ -210,6 +210,22 @@ class StopAfter(Hook):
             trainer.stop_requested = True
 
 
+class StopAtTime(Hook):
+    """Stops the loop after the first step that ends at or past ``deadline`` (``time.time()``
+    seconds): a time budget. ``stopped_at`` is that step (None while the budget lasts)."""
+
+    def __init__(self, deadline: float):
+        self.deadline = float(deadline)
+        self.stopped_at: int | None = None
+
+    def after_step(self, trainer, step: int, logs: dict[str, float]) -> None:
+        import time
+
+        if step < trainer.total_steps and time.time() >= self.deadline:
+            trainer.stop_requested = True
+            self.stopped_at = step
+
+
 class EMAHook(Hook):
     """Moves an EMA copy (:class:`cststereo.selftrain.ema.EMATeacher`) towards the trained model
     after each step, following the copy's own interval K (``every``; 1 = every step); not after

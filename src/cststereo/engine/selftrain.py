@@ -21,7 +21,7 @@ import torch
 from cststereo.config import to_dict
 from cststereo.engine.batches import StepBatches, step_generator
 from cststereo.engine.distributed import SINGLE, Dist, init_distributed
-from cststereo.engine.hooks import EMAHook, EveryN, JSONLLogger, ProgressBar, StopAfter
+from cststereo.engine.hooks import EMAHook, EveryN, JSONLLogger, ProgressBar, StopAfter, StopAtTime
 from cststereo.engine.selftrain_config import SelfTrainConfig
 from cststereo.engine.trainer import Trainer, atomic_torch_save, fit_run, open_run, unwrap
 from cststereo.errors import ConfigError, InputError
@@ -209,11 +209,13 @@ def _pool(specs, cfg: SelfTrainConfig, labels: bool, batch: int, salt: int) -> S
 
 def selftrain(cfg: SelfTrainConfig, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
               tensorboard: bool = True, stop_after: int | None = None,
-              dist_backend: str | None = None) -> dict[str, Path]:
+              dist_backend: str | None = None, deadline: float | None = None) -> dict[str, Path]:
     """Run CST self-training; writes student/teacher checkpoints, trainer state and logs in out_dir.
 
     ``stop_after`` stops after that many steps of this call (the run can be resumed later; a
-    damaged last trainer state falls back to the previous one). Under torchrun each rank trains
+    damaged last trainer state falls back to the previous one). ``deadline`` (``time.time()``
+    seconds) stops after the first step that ends past it: a time budget (the selection's best
+    student so far stays ``best_student``; the log's last row says ``budget_stop``). Under torchrun each rank trains
     its share of every global batch in DistributedDataParallel (``dist_backend``: auto, nccl or
     gloo); the EMA teacher is never wrapped and stays identical on every rank (it follows the
     synchronised student); rank 0 alone logs, validates, selects ``best_student`` (broadcast to
@@ -225,12 +227,12 @@ def selftrain(cfg: SelfTrainConfig, out_dir: str | Path, *, resume: bool = False
         raise ConfigError("self-training needs init: the checkpoint of a pretrained model")
     dist, device = init_distributed(cfg.device, dist_backend)
     try:
-        return _selftrain(cfg, Path(out_dir), dist, device, resume, progress, tensorboard, stop_after)
+        return _selftrain(cfg, Path(out_dir), dist, device, resume, progress, tensorboard, stop_after, deadline)
     finally:
         dist.close()
 
 
-def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after) -> dict[str, Path]:
+def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after, deadline) -> dict[str, Path]:
     from cststereo.engine.supervised import validate
     from cststereo.models import load_checkpoint, save_checkpoint
 
@@ -308,6 +310,9 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     trainer.hooks.append(EveryN(every, checkpoint))
     if stop_after is not None:
         trainer.hooks.append(StopAfter(trainer.step + stop_after))
+    budget = StopAtTime(deadline) if deadline is not None else None
+    if budget is not None:
+        trainer.hooks.append(budget)
     t0 = time.time()
     if resume is False:
         if dist.is_main:
@@ -324,7 +329,8 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     fit_run(trainer, out, dist)
     if dist.is_main:
         logger.write({"step": trainer.step, "wall_seconds": time.time() - t0,
-                      "cache_hits": step_fn.labeller.hits, "cache_misses": step_fn.labeller.misses})
+                      "cache_hits": step_fn.labeller.hits, "cache_misses": step_fn.labeller.misses,
+                      **({"budget_stop": True} if budget is not None and budget.stopped_at is not None else {})})
     dist.barrier()
     paths["best_student"] = out / "best_student.safetensors"
     return paths

@@ -101,6 +101,38 @@ def anchor_disagreement(disp: torch.Tensor, anchor: torch.Tensor, cfg: Selection
     return float(bad[ok].float().mean())
 
 
+def label_free_figures(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor,
+                       disp_right: torch.Tensor | None = None, *, sgbm: torch.Tensor | None = None,
+                       checked: torch.Tensor | None = None,
+                       cfg: SelectionConfig = SelectionConfig()) -> dict[str, float]:
+    """How far a disparity map (1,1,H,W) of one pair (1,3,H,W views) agrees with the images and
+    with SGBM, without labels (report figures; percentages):
+
+    * ``lr_consistency``: share of pixels whose match lies inside the right view and passes the
+      left-right check against ``disp_right`` (a method without a right-view map gives its own
+      ``checked`` mask instead, e.g. SGBM's left-right check);
+    * ``photometric``: mean truncated error of the locally normalised grey views (the selection
+      score's photometric term, in [0, cap]) over the pixels whose match lies inside the right view;
+    * ``sgbm_agreement``: share of the pixels where SGBM has a checked disparity (finite ``sgbm``)
+      at which ``disp_left`` is within ``lrc_tol`` of it.
+    """
+    _check_pair(left, right)
+    n_l = _normalise(left, cfg.window, cfg.contrast_floor)
+    n_r = _normalise(right, cfg.window, cfg.contrast_floor)
+    warped_r, in_bounds = warp_right_to_left(n_r, disp_left)
+    photo = (n_l - warped_r).abs().clamp_max(cfg.cap)
+    out = {"photometric": float(photo[in_bounds].mean()) if bool(in_bounds.any()) else float("nan")}
+    if disp_right is not None:
+        d_r_at, _ = warp_right_to_left(disp_right, disp_left)
+        ok = in_bounds & ((disp_left - d_r_at).abs() <= cfg.lrc_abs + cfg.lrc_rel * disp_left.abs())
+        out["lr_consistency"] = 100.0 * float(ok.float().mean())
+    elif checked is not None:
+        out["lr_consistency"] = 100.0 * float(checked.float().mean())
+    if sgbm is not None:
+        out["sgbm_agreement"] = 100.0 * (1.0 - anchor_disagreement(disp_left, sgbm, cfg))
+    return out
+
+
 def unsupervised_score(model, dataset, *, indices=None, iters: int | None = None,
                        device: torch.device | str = "cpu", cfg: SelectionConfig = SelectionConfig(),
                        anchors: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
