@@ -108,15 +108,19 @@ def choose_scales(probes: list[dict[str, Any]], volume: float, recipe_scales: tu
 
     Prediction scale: the smaller of ``sqrt(REF_PIXELS / median pixels)`` (the working size the
     recipe measured best at) and ``DISP_SHARE * volume / largest probed disparity`` (so that the
-    disparities at that scale stay inside the model's volume), rounded down to SCALE_STEP within
-    SCALE_RANGE. Self-training scales: the recipe's, multiplied so that their largest is the
-    prediction scale. Given ``train_scales`` / ``predict_scale`` override the rule."""
+    disparities at that scale stay inside the model's volume), in steps of SCALE_STEP (the first
+    to the nearest, the second down) within SCALE_RANGE. Self-training scales: the recipe's,
+    multiplied so that their largest is the prediction scale. Given ``train_scales`` / ``predict_scale`` override the rule."""
     pixels = float(np.median([h * w for h, w in (p["size"] for p in probes)]))
     d_max = max(max(p["model_p99"], p["sgbm_p99"]) for p in probes)
     by_size = math.sqrt(REF_PIXELS / pixels)
     by_disp = DISP_SHARE * volume / d_max if d_max > 0 else float("inf")
     lo, hi = SCALE_RANGE
-    rule = min(hi, max(lo, math.floor(min(by_size, by_disp) / SCALE_STEP + 1e-6) * SCALE_STEP))
+    # the working size to the nearest step (the recipe's own scale for images of the train split's
+    # size), the volume's bound rounded down (never past it)
+    step_size = round(by_size / SCALE_STEP) * SCALE_STEP
+    step_disp = math.floor(by_disp / SCALE_STEP + 1e-6) * SCALE_STEP if math.isfinite(by_disp) else float("inf")
+    rule = min(hi, max(lo, min(step_size, step_disp)))
     bound = "the disparity range" if by_disp < by_size else "the working size"
     why = (f"the median pair ({pixels / 1e6:.2f} MP) at about {REF_PIXELS / 1e6:.2f} MP, where the recipe measured "
            f"best, gives x{by_size:.2f}; the largest probed disparity, {d_max:.0f} px, stays within "
