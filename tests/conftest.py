@@ -31,22 +31,3 @@ def quick_demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "out"
     assert main(["demo", "--quick", "--out", str(out), "--no-progress"]) == 0
     return out
-
-
-@pytest.fixture()
-def few_held_out_scenes(tmp_path, monkeypatch):
-    """The demo with two of its seven bundled held-out real scenes (the quick demo's own test
-    scores all seven): for tests about something else, since each scene costs every evaluation."""
-    import shutil
-
-    from cststereo.engine import demo
-
-    small = tmp_path / "real_demo"
-    for sub in ("left", "right", "disp"):
-        (small / "test" / sub).mkdir(parents=True)
-        for f in sorted((demo.REAL_DEMO / "test" / sub).iterdir())[:2]:
-            shutil.copy(f, small / "test" / sub / f.name)
-    for sub in ("unlabelled", "SOURCES.md"):  # the bundled-scene demo reads these as shipped
-        (small / sub).symlink_to(demo.REAL_DEMO / sub)
-    monkeypatch.setattr(demo, "REAL_DEMO", small)
-    return small

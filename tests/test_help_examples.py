@@ -168,21 +168,15 @@ def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_t
     # the --quick example is the quick_demo fixture's run; the plain one is the full `make demo`
     assert [e for e, c in configs.items() if c == quick["config"]] == ["cststereo demo --quick --out demo_quick"]
     assert configs["cststereo demo --out demo_out"] == to_dict(demo_engine.DemoConfig())
-    user = [c for c in demo_calls if c.left]
-    assert user and user[0].real_scale == 0.5  # --scale 0.5 of the own-pairs example
     assert len(ran) == sum(len(help_examples(c)) for c in ORDER)
     print("\n".join(f"{t:6.1f} s  {e}" for e, t in times.items()))
 
 
 def _config_only(calls, result):
-    """run_demo up to the engine: records the config, checks the pairs it names, and returns the
+    """run_demo up to the engine: records the config and returns the
     result of the one demo run end to end (the quick_demo fixture's)."""
     def run(cfg, out_dir, progress=True):
-        from pathlib import Path
-
         calls.append(cfg)
-        for p in (*cfg.left, *cfg.right):
-            assert Path(p).is_file(), p
         return result
 
     return run

@@ -26,12 +26,10 @@ SHRINK = {"datasets": SYN, "val_dataset": None, "val_every": 0, "batch_size": 2,
 
 
 def _shrunk(name: str) -> SelfTrainConfig:
-    """The config the fixture's losses were computed with for ``name`` ("demo@pairs": the
-    demo's recipe as it runs on a user's pairs: teacher on the crops, SGBM anchors)."""
-    if name.startswith("demo"):
-        pairs = name == "demo@pairs"
-        return replace(demo.selftrain_config(demo.DemoConfig(), [], "crop" if pairs else "full",
-                                             "sgbm" if pairs else "none"), SHRINK)
+    """The config the fixture's losses were computed with for ``name`` (the demo's: its recipe as
+    the demo runs it, full-image teacher without anchors)."""
+    if name == "demo":
+        return replace(demo.selftrain_config(demo.DemoConfig(), [], "full", "none"), SHRINK)
     over = dict(SHRINK)
     if name == "paper":  # the full RAFT-Stereo from the authors' weights is a GPU job: the tiny one
         over.update(init="raft_stereo_tiny-synth", model=None)
@@ -46,11 +44,11 @@ def _losses(cfg: SelfTrainConfig, out: Path, steps: int = 20) -> list[float]:
 
 def test_the_fixture_covers_every_recipe():
     want = json.loads((FIXTURES / "recipe_losses.json").read_text())
-    assert set(want) == set(recipes.RECIPES) | {"demo@pairs"}, (
+    assert set(want) == set(recipes.RECIPES), (
         "a recipe was added or renamed: its first 20 steps' losses belong in tests/fixtures/recipe_losses.json")
 
 
-@pytest.mark.parametrize("name", sorted(set(recipes.RECIPES) | {"demo@pairs"}))
+@pytest.mark.parametrize("name", sorted(recipes.RECIPES))
 def test_every_recipe_gives_the_first_20_losses_of_before(name, tmp_path):
     """Computed by the code before the recipes moved into one table and the config was grouped."""
     pytest.importorskip("cv2")

@@ -1,5 +1,4 @@
 """The shipped pretrained model and the main job (`cststereo demo --quick`)."""
-import importlib.util
 import json
 from pathlib import Path
 
@@ -137,67 +136,33 @@ def test_shipped_real_scenes_match_the_source_folder():
         assert float((a.disp[0][m] - b.disp[0][m]).abs().max()) <= 1 / 256  # 16-bit PNG quantisation
 
 
-def test_demo_on_user_pairs_with_and_without_gt(tmp_path, few_held_out_scenes):
+def test_demo_on_own_pairs_points_to_adapt(capsys):
+    """``demo --left/--right`` moved to ``cststereo adapt``: a pointer, before any work."""
     from cststereo.cli import main
-    from cststereo.data.synthetic import write_dataset
 
-    write_dataset(tmp_path / "mine", "target_weak", n=2, size=(128, 256), seed=3, progress=False)
-    common = ["--left", str(tmp_path / "mine" / "left"), "--right", str(tmp_path / "mine" / "right"),
-              "--steps", "2", "--set", "select_images=1", "--no-progress"]
-    assert main(["demo", "--out", str(tmp_path / "with_gt"), "--gt", str(tmp_path / "mine" / "disp"), *common]) == 0
-    res = json.loads((tmp_path / "with_gt" / "metrics.json").read_text())
-    assert {"user_pairs", "real_test"} <= set(res["before"]) and "user_pairs" in res["confidence"]
-    assert res["main_set"] == "user_pairs" and res["teacher_input"] == "crop"
-    log = [json.loads(x) for x in open(tmp_path / "with_gt" / "selftrain" / "log.jsonl")]
-    if importlib.util.find_spec("cv2"):  # anchor=auto on the user's pairs: SGBM anchors, crop teacher
-        assert res["anchor"] == "sgbm" and "SGBM" in res["selection"]
-        assert all(0 < r["anchor_frac"] < 1 for r in log if "loss" in r)
-        assert all("select_anchor" in r for r in log if "select_score" in r)
-    else:
-        assert res["anchor"] == "none" and "OpenCV is missing" in res["anchor_note"]
-    for tag in ("before", "after"):  # the table's EPE is the mean over the pairs of the saved predictions'
-        epes = []
-        for name in ("000000", "000001"):
-            gt, valid = io.read_disparity(tmp_path / "mine" / "disp" / f"{name}.pfm")
-            pred = io.read_pfm(tmp_path / "with_gt" / "predictions" / "user_pairs" / f"{name}_{tag}.pfm")
-            epes.append(disparity_metrics(pred, gt, valid)["epe"])
-        assert res[tag]["user_pairs"]["epe"] == pytest.approx(np.mean(epes), rel=1e-4)
-    assert main(["demo", "--out", str(tmp_path / "no_gt"), *common, "--anchor", "none"]) == 0
-    res = json.loads((tmp_path / "no_gt" / "metrics.json").read_text())
-    assert set(res["before"]) == {"real_test"} and res["anchor"] == "none"
-    log = [json.loads(x) for x in open(tmp_path / "no_gt" / "selftrain" / "log.jsonl")]
-    assert not any("anchor_frac" in r or "select_anchor" in r for r in log)
-    assert (tmp_path / "no_gt" / "predictions" / "user_pairs" / "000000_after.pfm").exists()
-    assert (tmp_path / "no_gt" / "report.html").exists()
+    assert main(["demo", "--left", "l", "--right", "r", "--out", "x"]) == 1
+    err = capsys.readouterr().err
+    assert "cststereo adapt --left L --right R --out DIR" in err
 
 
 def test_demo_anchor_resolution(monkeypatch):
-    """anchor=auto: SGBM anchors on the user's pairs when OpenCV is there, none on the bundled
-    scenes or without OpenCV (said in the note); anchor=sgbm without OpenCV fails before any work."""
+    """anchor=none by default; anchor=sgbm without OpenCV fails before any work."""
     from cststereo.config import replace
     from cststereo.engine import demo
     from cststereo.errors import ConfigError
 
-    user = demo.DemoConfig(left=("l.png",), right=("r.png",))
     assert demo.resolve_anchor(demo.DemoConfig())[0] == "none"
-    assert demo.resolve_anchor(replace(user, {"anchor": "none"}))[0] == "none"
     def missing(what="SGBM"):
         raise ConfigError(f"{what} needs OpenCV")
 
-    monkeypatch.setattr(baselines, "have_opencv", lambda: False)
     monkeypatch.setattr(baselines, "require_opencv", missing)
-    mode, note = demo.resolve_anchor(user)
-    assert mode == "none" and "OpenCV is missing" in note
     with pytest.raises(ConfigError, match="anchor=sgbm needs OpenCV"):
-        demo.resolve_anchor(replace(user, {"anchor": "sgbm"}))
-    monkeypatch.setattr(baselines, "have_opencv", lambda: True)
-    assert demo.resolve_anchor(user)[0] == "sgbm"
+        demo.resolve_anchor(replace(demo.DemoConfig(), {"anchor": "sgbm"}))
 
 
-def test_demo_datasets_bundled_and_user_pairs():
+def test_demo_datasets_bundled():
     """The demo's data: the bundled unlabelled scenes (as many as asked, Motorcycle last) with the
-    held-out real scenes as the main set; the user's pairs without GT, the held-out scenes still
-    the main set (with GT: test_demo_on_user_pairs_with_and_without_gt)."""
+    held-out real scenes as the main set."""
     from cststereo.config import replace
     from cststereo.engine import demo
     from cststereo.errors import ConfigError
@@ -208,9 +173,6 @@ def test_demo_datasets_bundled_and_user_pairs():
     assert len(unl[0].build()) == 3
     evals, unl, main_key = demo.demo_datasets(replace(demo.DemoConfig(), {"unlabelled": 0}))
     assert [s.name for s in unl] == ["motorcycle"]
-    user = demo.DemoConfig(left=("l.png",), right=("r.png",))
-    evals, unl, main_key = demo.demo_datasets(user)
-    assert main_key == "real_test" and set(evals) == {"real_test"} and [s.name for s in unl] == ["pairs"]
     with pytest.raises(ConfigError, match="unlabelled must be in 0..8"):
         demo.demo_datasets(replace(demo.DemoConfig(), {"unlabelled": 9}))
 

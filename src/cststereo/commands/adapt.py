@@ -95,7 +95,7 @@ def run(args) -> int:
     cfg = AdaptConfig(preset=args.preset, checkpoint=args.checkpoint, budget=args.budget,
                       train_scales=tuple(args.train_scales or ()), predict_scale=args.predict_scale,
                       seed=args.seed, device=args.device or "cpu", selftrain=parse_overrides(args.set))
-    result = run_adapt(cfg, pairs, out, gts=gts, progress=not args.no_progress)
+    result = run_adapt(cfg, pairs, out, gts=gts, progress="lines" if args.no_progress else True)
     for row in result.get("metrics", []):
         print(f"{row['method']}: EPE {row['EPE px']:.2f} px, bad-2 {row['bad-2 %']:.1f} %")
     print(f"{result['budget_note']}; {result['seconds'] / 60:.1f} min in all")

@@ -1,6 +1,8 @@
 """``cststereo demo``: the main job, end to end on real data with the shipped model."""
 from __future__ import annotations
 
+import argparse
+
 HELP = "the main job: evaluate, self-train with CST on unlabelled target images, evaluate, report"
 DESCRIPTION = """\
 Runs the whole method on CPU with the shipped pretrained model, offline:
@@ -15,17 +17,12 @@ Runs the whole method on CPU with the shipped pretrained model, offline:
      OUT/predictions/SET/*.pfm; the report names the checkpoint to keep.
 The full run takes about 6 minutes on 2 cores, --quick about 1 minute.
 
-With --left/--right the same job runs on your own rectified pairs (files, folders or globs);
-the teacher then runs on the training crops, so a step costs the same whatever the number
-and size of your images, and (with OpenCV installed) OpenCV SGBM's left-right-checked
-disparities of your images replace the teacher's pseudo-labels where SGBM finds one
-(--anchor, default auto; an option of this project, not the paper's). --gt (optional) is used
-only for the before/after evaluation.
+For your own pairs use `cststereo adapt --left L --right R --out DIR` (the recommended recipe,
+sized from your pairs, SGBM side by side; `demo --left/--right` now says so).
 
 Examples:
   cststereo demo --out demo_out
   cststereo demo --quick --out demo_quick
-  cststereo demo --left my/left --right my/right --out my_demo --scale 0.5
 """
 
 
@@ -36,19 +33,16 @@ def add_arguments(p) -> None:
     p.add_argument("--quick", action="store_true", help="a short run (a few steps) to check the set-up")
     p.add_argument("--checkpoint", "-c", default=None,
                    help="pretrained model to start from (default: the demo recipe's, raft_stereo_tiny-synth)")
-    p.add_argument("--left", default=None, help="your left image(s): file, folder or glob")
-    p.add_argument("--right", default=None, help="your right image(s), paired by name as in predict --help")
-    p.add_argument("--gt", default=None, help="optional ground truth disparity file(s) for evaluation only")
-    add_scale_arg(p, "here the real pairs (Motorcycle or --left/--right) are resized by S for the evaluation and "
-                     "the self-training, and the report's maps are at that size (default 0.5 for Motorcycle, "
-                     "1 for your pairs)")
+    for flag in ("--left", "--right", "--gt"):  # moved to `cststereo adapt`: a pointer, not "unrecognized"
+        p.add_argument(flag, default=None, help=argparse.SUPPRESS)
+    add_scale_arg(p, "here the Motorcycle pair is resized by S for the evaluation and the self-training, and "
+                     "the report's maps are at that size (default 0.5)")
     p.add_argument("--steps", type=int, default=None, help="self-training steps (default: the demo recipe's 240, --quick 12)")
-    p.add_argument("--anchor", choices=("auto", "none", "sgbm"), default=None,
+    p.add_argument("--anchor", choices=("none", "sgbm"), default=None,
                    help="sgbm: OpenCV SGBM's left-right-checked disparities of the unlabelled images replace "
                         "the teacher's pseudo-labels where SGBM has one, and count in the label-free choice "
                         "of the student (an option of this project, not the paper's; needs "
-                        "opencv-python-headless). Default auto: sgbm on your --left/--right pairs when OpenCV "
-                        "is installed, none on the bundled scenes")
+                        "opencv-python-headless). Default none")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a DemoConfig value, or a key of its self-training recipe `demo` "
                         "(cststereo selftrain --list-presets), e.g. steps=120 or teacher.ema_every=20")
@@ -57,8 +51,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from cststereo.commands._common import list_files, setup_runtime
-    from cststereo.commands.predict import _pairs
+    from cststereo.commands._common import setup_runtime
     from cststereo.config import parse_overrides
     from cststereo.engine.demo import QUICK, demo_config, run_demo
     from cststereo.errors import ConfigError
@@ -66,17 +59,11 @@ def run(args) -> int:
     setup_runtime(args)
     over = dict(QUICK) if args.quick else {}
     over.update(checkpoint=args.checkpoint, seed=args.seed, device=args.device)
-    if bool(args.left) != bool(args.right):
-        raise ConfigError("give both --left and --right (or neither, for the Motorcycle demo)")
-    if args.left:
-        pairs = _pairs(args.left, args.right)
-        over.update(left=[p[0] for p in pairs], right=[p[1] for p in pairs], real_scale=args.scale or 1.0)
-        if args.gt:
-            gts = [str(g) for g in list_files(args.gt, (".pfm", ".png", ".npy"))]
-            if len(gts) != len(pairs):
-                raise ConfigError(f"--gt gives {len(gts)} files for {len(pairs)} pairs")
-            over["gt"] = gts
-    elif args.scale is not None:
+    if args.left or args.right or args.gt:
+        raise ConfigError("the demo runs on its bundled scenes; for your own pairs use `cststereo adapt --left L "
+                          "--right R --out DIR [--gt G]` (the recommended recipe sized from your pairs, SGBM side "
+                          "by side; cststereo adapt --help)")
+    if args.scale is not None:
         over["real_scale"] = args.scale
     if args.anchor is not None:
         over["anchor"] = args.anchor

@@ -226,8 +226,9 @@ METRIC_FIELDS = (("EPE px", "epe"), ("bad-1 %", "bad1"), ("bad-2 %", "bad2"), ("
 
 
 def run_adapt(cfg: AdaptConfig, pairs: list[tuple[str, str]], out_dir: str | Path, *,
-              gts: list[str] | None = None, progress: bool = True) -> dict[str, Any]:
-    """The whole command (module doc); returns what ``OUT/metrics.json`` holds."""
+              gts: list[str] | None = None, progress: bool | str = True) -> dict[str, Any]:
+    """The whole command (module doc); returns what ``OUT/metrics.json`` holds. ``progress``: the
+    self-training's progress bar (True), plain lines ("lines") or nothing (False)."""
     from cststereo.baselines import require_opencv
     from cststereo.config import replace
     from cststereo.engine.batches import DatasetSpec

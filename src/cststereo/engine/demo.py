@@ -1,11 +1,11 @@
 """The main job: evaluate the shipped model, self-train it with CST on unlabelled REAL images,
 evaluate again next to the classical SGBM baseline, and write a report a person can read.
 
-Default data (all offline, inside the package): real Middlebury scenes at half size
-(``assets/real_demo``: ``unlabelled/`` scenes of the project's ``train`` split, images only, used for
-self-training; ``test/`` 7 held-out scenes of other scene families, with ground truth, used for
-evaluation only) and the Middlebury 2014 Motorcycle pair bundled with scikit-image (self-trained on
-without its GT, evaluated with it). With ``left``/``right`` the job runs on the user's own pairs.
+Data (all offline, inside the package): real Middlebury scenes at half size (``assets/real_demo``:
+``unlabelled/`` scenes of the project's ``train`` split, images only, used for self-training;
+``test/`` 7 held-out scenes of other scene families, with ground truth, used for evaluation only)
+and the Middlebury 2014 Motorcycle pair bundled with scikit-image (self-trained on without its GT,
+evaluated with it). A user's own pairs go to ``cststereo adapt`` (:mod:`cststereo.engine.adapt`).
 
 No label is used to train or to choose: the student is the checkpoint with the lowest label-free
 score (:mod:`cststereo.selftrain.selection`) on the unlabelled images themselves.
@@ -39,19 +39,15 @@ class DemoConfig:
     checkpoint: str | None = None  # the model to start from; None: the recipe's init
     recipe: str = "demo"
     selftrain: dict[str, Any] = field(default_factory=dict)
-    real_scale: float = 0.5  # Motorcycle 500x741 -> 250x370; the user's pairs: their scale
-    left: tuple[str, ...] = ()  # user pairs instead of the bundled scenes
-    right: tuple[str, ...] = ()
-    gt: tuple[str, ...] = ()
+    real_scale: float = 0.5  # Motorcycle 500x741 -> 250x370
     unlabelled: int = 8  # bundled unlabelled real scenes to self-train on (at most 8)
-    # "auto": full-image teacher with its cache on the bundled half-size scenes, the teacher on the
-    # crops for the user's pairs (a step then costs the same whatever the number and size of images)
-    teacher_input: Literal["auto", "full", "crop"] = "auto"
+    # "full": the teacher on the full images, its labels cached (the bundled half-size scenes are
+    # small); "crop": on the training crops (the paper's Algorithm 1)
+    teacher_input: Literal["full", "crop"] = "full"
     # "sgbm": OpenCV SGBM's left-right-checked disparities of the unlabelled images replace the
     # pseudo-labels where they exist and join the label-free selection (SelfTrainConfig.anchor);
-    # "auto": sgbm on the user's pairs when OpenCV is installed (self-training on the images one
-    # wants depth for, where the anchors were measured to help), none on the bundled scenes
-    anchor: Literal["auto", "none", "sgbm"] = "auto"
+    # "none": the paper's self-training (the demo's default)
+    anchor: Literal["none", "sgbm"] = "none"
     sgbm: bool = True  # compare with OpenCV SGBM when opencv-python-headless is installed
     seed: int = 0
     device: str = "cpu"
@@ -101,14 +97,6 @@ def demo_datasets(cfg: DemoConfig):
     from cststereo.data.registry import build_dataset
 
     test = build_dataset("folder", root=str(REAL_DEMO / "test"))
-    if cfg.left:
-        kw: dict[str, Any] = {"left": list(cfg.left), "right": list(cfg.right), "scale": cfg.real_scale}
-        unl = [DatasetSpec("pairs", dict(kw))]
-        evals = {}
-        if cfg.gt:
-            evals["user_pairs"] = build_dataset("pairs", **kw, gt=list(cfg.gt))
-        evals["real_test"] = test
-        return evals, unl, ("user_pairs" if cfg.gt else "real_test")
     if not 0 <= cfg.unlabelled <= 8:
         raise ConfigError(f"unlabelled must be in 0..8 (bundled scenes), got {cfg.unlabelled}")
     unl = [DatasetSpec("motorcycle", {"scale": cfg.real_scale})]
@@ -138,19 +126,12 @@ def _sgbm_scores(evals: dict, enabled: bool) -> tuple[dict, dict, str]:
 
 def resolve_anchor(cfg: DemoConfig) -> tuple[str, str]:
     """(the anchor mode the self-training uses, a sentence for the report)."""
-    from cststereo.baselines import have_opencv, require_opencv
+    from cststereo.baselines import require_opencv
 
     if cfg.anchor == "sgbm":
         require_opencv("anchor=sgbm")  # before any work
         return "sgbm", "SGBM anchors (anchor=sgbm)"
-    if cfg.anchor == "none":
-        return "none", "no anchors (anchor=none)"
-    if not cfg.left:
-        return "none", "no anchors (anchor=auto: the bundled scenes self-train without them)"
-    if not have_opencv():
-        return "none", ("no anchors (anchor=auto, but OpenCV is missing: pip install "
-                        "opencv-python-headless to self-train with SGBM anchors)")
-    return "sgbm", "SGBM anchors (anchor=auto on your pairs)"
+    return "none", "no anchors (anchor=none)"
 
 
 def selftrain_config(cfg: DemoConfig, unl_specs, teacher_input: str, anchor: str):
@@ -176,7 +157,7 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     """Run the whole job; returns the metrics.json content (also written to ``out_dir``)."""
     from cststereo.engine.confidence import evaluate_confidence
     from cststereo.engine.recipes import get_preset
-    from cststereo.engine.evaluate import evaluate, predict
+    from cststereo.engine.evaluate import evaluate
     from cststereo.engine.selftrain import selftrain
     from cststereo.models import load_checkpoint
 
@@ -186,12 +167,11 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
     torch.manual_seed(cfg.seed)
     anchor, anchor_note = resolve_anchor(cfg)
     evals, unl_specs, main_key = demo_datasets(cfg)
-    teacher_input = cfg.teacher_input if cfg.teacher_input != "auto" else ("crop" if cfg.left else "full")
+    teacher_input = cfg.teacher_input
     st_cfg = selftrain_config(cfg, unl_specs, teacher_input, anchor)
     checkpoint = cfg.checkpoint or get_preset(cfg.recipe).init
     model = load_checkpoint(checkpoint, device=cfg.device)
     say = (lambda s: print(s, flush=True)) if progress else (lambda s: None)
-    unlabelled_pairs = unl_specs[0].build(labels=False) if cfg.left and not cfg.gt else None
     first_pred: dict[str, np.ndarray] = {}  # tag -> prediction of the main set's first pair
     per_scene: dict[str, dict[str, dict[str, float]]] = {}  # set -> model -> scene -> EPE
 
@@ -208,11 +188,6 @@ def run_demo(cfg: DemoConfig, out_dir: str | Path, *, progress: bool = True) -> 
                 _save_pred(out / "predictions" / key / f"{name}_{tag}.pfm", pred)
             if key == main_key:
                 first_pred[tag] = next(iter(r["predictions"].values()))
-        if unlabelled_pairs is not None:  # the user's pairs without GT: predictions only
-            for i in range(len(unlabelled_pairs)):
-                s = unlabelled_pairs[i]
-                d = predict(m, s.left[None].to(cfg.device), s.right[None].to(cfg.device)).disp[0, 0]
-                _save_pred(out / "predictions" / "user_pairs" / f"{s.name}_{tag}.pfm", d.cpu().numpy())
         return res
 
     say(f"[1/4] evaluating {checkpoint} and SGBM before self-training")
@@ -286,7 +261,6 @@ def _resolution(evals: dict, cfg: DemoConfig) -> str:
         sizes = {ds[i].size for i in range(len(ds))}
         hs, ws = [s[0] for s in sizes], [s[1] for s in sizes]
         size = f"{hs[0]}x{ws[0]}" if len(sizes) == 1 else f"{min(hs)}-{max(hs)}x{min(ws)}-{max(ws)}"
-        scale = ("half of the stored Middlebury size" if key == "real_test"
-                 else f"scale {cfg.real_scale} of the files")
+        scale = "half of the stored Middlebury size" if key == "real_test" else f"scale {cfg.real_scale} of the files"
         parts.append(f"{key}: {len(ds)} pair(s) at {size} (HxW, {scale})")
     return "; ".join(parts) + "; disparities in pixels of the evaluated size"

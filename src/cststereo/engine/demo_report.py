@@ -14,7 +14,7 @@ CONF_ORDER = ("oracle", "w_soft", "w_rc", "w_ic", "lrc", "dde", "random")
 CONF_LABEL = {"oracle": "oracle (by true error)", "w_soft": "w_soft = w_rc * w_ic (CST)", "w_rc": "w_rc (MRPCF)",
               "w_ic": "w_ic (IPCF)", "lrc": "LRC", "dde": "DDE (correlation softmax)", "random": "random"}
 SET_LABEL = {"real_test": "held-out real scenes (7 Middlebury test scenes, half size)",
-             "motorcycle": "Motorcycle (Middlebury 2014)", "user_pairs": "your pairs"}
+             "motorcycle": "Motorcycle (Middlebury 2014)"}
 MODELS = (("pretrained", "before"), ("SGBM (OpenCV)", "sgbm"), ("CST student (chosen without labels)", "after"),
           ("CST teacher (EMA, final)", "after_teacher"),
           ("hybrid: CST student + SGBM where its left-right check passes (predict --fuse-sgbm)", "after_fused"))
