@@ -554,3 +554,16 @@ def test_anchored_run_on_images_smaller_than_the_crop(init_ckpt, tmp_path, teach
     assert [r["step"] for r in logs if "select_score" in r] == [0, 1, 2]
     assert all(np.isfinite(r["loss"]) and 0 < r["anchor_frac"] <= 1 for r in logs if "loss" in r)
     assert paths
+
+
+def test_a_deadline_stops_the_run_with_the_best_student_so_far(init_ckpt, tmp_path):
+    """selftrain(deadline=...): a budget already spent stops after the first step; the log says
+    budget_stop, and best_student is the start's (step 0, the only check so far)."""
+    import time
+
+    cfg = _cfg(init_ckpt, steps=4, select_every=2, save_every=2)
+    paths = selftrain(cfg, tmp_path / "run", progress=False, tensorboard=False, deadline=time.time())
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert rows[-1]["budget_stop"] is True and rows[-1]["step"] == 1
+    assert json.loads((tmp_path / "run" / "best_student.json").read_text())["step"] == 0
+    assert paths["best_student"].exists()

@@ -157,3 +157,32 @@ def test_corrupt_state_is_a_clear_error(tmp_path):
     p.write_bytes(b"not a checkpoint")
     with pytest.raises(CSTStereoError, match="corrupt"):
         load_trainer_state(p)
+
+
+def test_a_time_budget_stops_before_the_step_that_would_not_fit():
+    """StopAtTime: plain steps of 1 s, a check of 10 s after every 5th step. It stops after the
+    last step whose successor (with its check) would not end by the deadline; the start's own
+    check tells the cost of the first one, later ones are measured."""
+    from types import SimpleNamespace
+
+    from cststereo.engine.hooks import StopAtTime
+
+    def run(deadline, expect=None):
+        now = [0.0]
+        hook = StopAtTime(deadline, interval=5, clock=lambda: now[0])
+        if expect is not None:
+            hook.expect_check(expect)
+        tr = SimpleNamespace(total_steps=100, stop_requested=False)
+        hook.on_start(tr)
+        step = 0
+        while not tr.stop_requested:
+            step += 1
+            now[0] += 1.0 + (10.0 if step % 5 == 0 else 0.0)
+            hook.after_step(tr, step, {})
+        assert hook.stopped_at == step
+        return step, now[0]
+
+    assert run(12.0, expect=10.0) == (4, 4.0)  # step 5 and its check would end at 15 s
+    assert run(12.0) == (5, 15.0)  # without the estimate the first check overruns
+    assert run(21.0, expect=10.0) == (9, 19.0)  # step 10 and its check (11 s measured) would end at 30 s
+    assert run(31.0, expect=10.0) == (11, 31.0)  # a plain step that ends on the deadline still runs

@@ -211,17 +211,43 @@ class StopAfter(Hook):
 
 
 class StopAtTime(Hook):
-    """Stops the loop after the first step that ends at or past ``deadline`` (``time.time()``
-    seconds): a time budget. ``stopped_at`` is that step (None while the budget lasts)."""
+    """A time budget: stops the loop after the step past which the next one would not end by
+    ``deadline`` (``clock()`` seconds, default ``time.time``). Place it after the checkpoint
+    hook: the time between two of its calls is then a step plus, every ``interval`` steps, the
+    check (validation, selection) that follows it, and it keeps a typical value of each (the
+    median of the plain steps, the last checked one) to tell whether the next step fits.
+    ``stopped_at`` is the step it stopped after (None while the budget lasts)."""
 
-    def __init__(self, deadline: float):
-        self.deadline = float(deadline)
-        self.stopped_at: int | None = None
-
-    def after_step(self, trainer, step: int, logs: dict[str, float]) -> None:
+    def __init__(self, deadline: float, interval: int = 0, clock=None):
         import time
 
-        if step < trainer.total_steps and time.time() >= self.deadline:
+        self.deadline, self.interval = float(deadline), int(interval)
+        self.clock = clock or time.time
+        self.stopped_at: int | None = None
+        self._last: float | None = None
+        self._plain: list[float] = []
+        self._checked: float = 0.0
+
+    def expect_check(self, seconds: float) -> None:
+        """What a check is expected to cost before one was seen (e.g. the start's own check)."""
+        self._checked = max(self._checked, float(seconds))
+
+    def on_start(self, trainer) -> None:
+        self._last = self.clock()
+
+    def after_step(self, trainer, step: int, logs: dict[str, float]) -> None:
+        now = self.clock()
+        if self._last is not None:
+            dt = now - self._last
+            if self.interval and step % self.interval == 0:
+                self._checked = dt
+            else:
+                self._plain.append(dt)
+        self._last = now
+        plain = sorted(self._plain)[len(self._plain) // 2] if self._plain else 0.0
+        nxt = step + 1
+        need = max(plain, self._checked) if self.interval and nxt % self.interval == 0 else plain
+        if step < trainer.total_steps and now + need > self.deadline:
             trainer.stop_requested = True
             self.stopped_at = step
 

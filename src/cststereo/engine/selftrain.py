@@ -310,7 +310,7 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
     trainer.hooks.append(EveryN(every, checkpoint))
     if stop_after is not None:
         trainer.hooks.append(StopAfter(trainer.step + stop_after))
-    budget = StopAtTime(deadline) if deadline is not None else None
+    budget = StopAtTime(deadline, every) if deadline is not None else None
     if budget is not None:
         trainer.hooks.append(budget)
     t0 = time.time()
@@ -322,7 +322,10 @@ def _selftrain(cfg, out, dist, device, resume, progress, tensorboard, stop_after
                 start.update({f"val_student_{k}": v for k, v in m.items()})
                 start.update({f"val_teacher_{k}": v for k, v in m.items()})
                 teacher_val.update(version=teacher.version, metrics=m)  # the teacher starts as the student
+            t_check = time.time()
             start.update(selector.score(student, start))
+            if budget is not None:  # a later check costs about what the start's did
+                budget.expect_check(time.time() - t_check)
             logger.write({"step": 0, **start})
             selector.consider(student, 0, start, meta)
         selector.best = dist.broadcast(selector.best)
