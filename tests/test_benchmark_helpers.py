@@ -482,3 +482,23 @@ def test_conv_backends_records_each_call_and_counts_its_flops_like_torch():
         step()
     ours = sum(n * cb.conv_flops(k) * (3 if k[-1] else 2) for k, n in calls.items())
     assert ours == counter.get_total_flops()
+
+
+def test_adapt_real_merges_seeds_into_mean_and_half_range(tmp_path):
+    import json
+
+    ar = _load("adapt_real")
+    res = {s: {"metrics": [{"method": "m", "EPE px": e, "bad-2 %": b}], "seconds": 60.0 * t, "steps_done": 400,
+               "choice": {"predict_scale": 1.5}}
+           for s, (e, b, t) in enumerate([(2.0, 20.0, 20), (3.0, 22.0, 30), (2.5, 24.0, 25)])}
+    got = ar.merge(res)
+    assert got["methods"]["m"]["epe"]["mean"] == pytest.approx(2.5) and got["methods"]["m"]["epe"]["spread"] == 0.5
+    assert got["methods"]["m"]["bad2"]["values"] == [20.0, 22.0, 24.0] and got["minutes"]["mean"] == pytest.approx(25)
+    root = tmp_path / "real"
+    for sub in ("left", "right", "disp"):
+        (root / sub).mkdir(parents=True)
+        for n in ("a", "b"):
+            (root / sub / f"{n}.{'pfm' if sub == 'disp' else 'png'}").write_bytes(b"x")
+    (root / "splits.json").write_text(json.dumps({"test": ["b"], "train": ["a"]}))
+    dirs = ar.split_folders(root, "test", tmp_path / "t")
+    assert [sorted(p.name for p in d.iterdir()) for d in dirs] == [["b.png"], ["b.png"], ["b.pfm"]]

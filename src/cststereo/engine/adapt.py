@@ -215,8 +215,9 @@ def _mean_rows(per_pair: dict[str, dict], key: str, methods, fields) -> list[dic
     for m in methods:
         vals = [p[key][m] for p in per_pair.values() if m in p.get(key, {})]
         if vals:
-            rows.append({"method": LABEL[m], **{label: float(np.mean([v[f] for v in vals])) if f in vals[0] else None
-                                                for label, f in fields}})
+            mean = {label: float(np.mean([v[f] for v in vals])) if f in vals[0] else float("nan")
+                    for label, f in fields}  # NaN: the figure does not apply (SGBM's agreement with itself)
+            rows.append({"method": LABEL[m], **mean})
     return rows
 
 
