@@ -144,7 +144,6 @@ def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_t
     import json
 
     import cststereo.engine.demo as demo_engine
-    from cststereo.config import to_dict
 
     quick = json.loads((quick_demo / "metrics.json").read_text())  # `demo --quick`, run end to end
     demo_calls = []
@@ -164,19 +163,20 @@ def test_every_help_example_runs_as_written(scratch, capsys, monkeypatch, keep_t
             ran.append(example)
     assert (scratch / "runs" / "cst" / "best_student.safetensors").is_file()
     assert (scratch / "pred_half" / "000000.png").is_file() and (scratch / "eval_out" / "metrics.json").is_file()
-    configs = {e: to_dict(c) for e, c in zip(help_examples("demo"), demo_calls, strict=True)}
-    # the --quick example is the quick_demo fixture's run; the plain one is the full `make demo`
-    assert [e for e, c in configs.items() if c == quick["config"]] == ["cststereo demo --quick --out demo_quick"]
-    assert configs["cststereo demo --out demo_out"] == to_dict(demo_engine.DemoConfig())
+    calls = dict(zip(help_examples("demo"), demo_calls, strict=True))
+    # the --quick example is what the quick_demo fixture runs end to end; the plain one is `make demo`
+    assert calls["cststereo demo --quick --out demo_quick"]["quick"] is True
+    assert calls["cststereo demo --out demo_out"] == {"quick": False, "budget": 60.0, "seed": 0, "device": "cpu",
+                                                      "overrides": {}, "progress": "lines"}
     assert len(ran) == sum(len(help_examples(c)) for c in ORDER)
     print("\n".join(f"{t:6.1f} s  {e}" for e, t in times.items()))
 
 
 def _config_only(calls, result):
-    """run_demo up to the engine: records the config and returns the
-    result of the one demo run end to end (the quick_demo fixture's)."""
-    def run(cfg, out_dir, progress=True):
-        calls.append(cfg)
+    """run_demo up to the engine: records its options and returns the result of the one demo run
+    end to end (the quick_demo fixture's)."""
+    def run(out_dir, **options):
+        calls.append(options)
         return result
 
     return run

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from cststereo.config import from_dict, replace, to_dict
-from cststereo.engine import demo, recipes
+from cststereo.engine import recipes
 from cststereo.engine.selftrain import selftrain
 from cststereo.engine.selftrain_config import FLAT_ALIASES, SelfTrainConfig
 from cststereo.errors import ConfigError
@@ -26,10 +26,7 @@ SHRINK = {"datasets": SYN, "val_dataset": None, "val_every": 0, "batch_size": 2,
 
 
 def _shrunk(name: str) -> SelfTrainConfig:
-    """The config the fixture's losses were computed with for ``name`` (the demo's: its recipe as
-    the demo runs it, full-image teacher without anchors)."""
-    if name == "demo":
-        return replace(demo.selftrain_config(demo.DemoConfig(), [], "full", "none"), SHRINK)
+    """The config the fixture's losses were computed with for ``name``."""
     over = dict(SHRINK)
     if name == "paper":  # the full RAFT-Stereo from the authors' weights is a GPU job: the tiny one
         over.update(init="raft_stereo_tiny-synth", model=None)

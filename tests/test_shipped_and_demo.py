@@ -48,69 +48,56 @@ def test_every_shipped_model_is_positive_self_describing_and_beats_random_weight
 
 
 def test_demo_quick_writes_report_json_and_predictions(quick_demo):
+    """The quick demo is `cststereo adapt` on two bundled scenes: its choice, the three methods'
+    outputs at the scenes' size, the report, and the student kept by the label-free score."""
+    from cststereo.engine.demo import demo_pairs
+
     out = quick_demo
     res = json.loads((out / "metrics.json").read_text())
-    keys = {"epe", "d1", "bad1", "bad2", "bad3", "bad4", "rmse"}
-    for phase in ("before", "after", "after_teacher"):
-        for data in ("real_test", "motorcycle"):
-            assert keys <= set(res[phase][data]), (phase, data)
-    assert res["anchor"] == "none"  # anchor=auto: the bundled scenes self-train without anchors
-    if baselines.have_opencv():  # make installs it; SGBM sits beside the networks in the table
-        assert keys <= set(res["sgbm"]["real_test"]) and keys <= set(res["sgbm"]["motorcycle"])
-        # and the hybrid of the chosen student with SGBM (predict --fuse-sgbm)
-        assert keys <= set(res["after_fused"]["real_test"]) and 0 < res["after_fused"]["motorcycle"]["sgbm_share"] < 1
-        assert set(res["per_scene_epe"]["real_test"]["after_fused"]) == set(res["per_scene_epe"]["real_test"]["after"])
-    per_scene = res["per_scene_epe"]["real_test"]
-    assert len(per_scene["before"]) == 7 and set(per_scene["before"]) == set(per_scene["after"])
-    assert np.mean(list(per_scene["before"].values())) == pytest.approx(res["before"]["real_test"]["epe"])
-    conf = res["confidence"]["real_test"]
-    for name in ("w_rc", "w_ic", "w_soft", "lrc", "dde", "random", "oracle"):
-        assert {"ause", "keep50_epe"} <= set(conf[name]), name
-    assert conf["oracle"]["ause"] == 0.0 and conf["oracle"]["keep50_epe"] <= conf["random"]["keep50_epe"]
-    assert res["steps"] == 12 and res["seconds"] > 0 and "config" in res and "250x370" in res["resolution"]
-    assert res["main_set"] == "real_test" and "best_student.safetensors" in res["keep"]
-    assert res["selected_is_start"] == (res["selected_step"] == 0)
+    pairs, _ = demo_pairs(2)
+    names = [Path(lp).stem for lp, _ in pairs]
+    assert res["pairs"] == names and res["preset"] == "real-wide" and res["steps"] == 6 == res["steps_done"]
+    # --quick runs the scenes at their own size (the full demo: the rule's scale)
+    assert res["choice"]["predict_scale"] == 1.0 and res["choice"]["train_scales"] == [1.0]
+    for name, (lp, _) in zip(names, pairs):
+        h, w = io.read_image(lp).shape[:2]
+        for sub in ("student", "pretrained", "sgbm"):
+            assert io.read_pfm(out / sub / f"{name}.pfm").shape == (h, w) and (out / sub / f"{name}.png").exists()
+        assert (out / "figures" / f"{name}.png").exists()
+    assert {r["method"] for r in res["metrics"]} == {"pretrained", "SGBM (OpenCV)", "CST student",
+                                                     "student + SGBM where its left-right check passes"}
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") >= 5 and "Before and after" in html and "SGBM" in html
+    assert html.count("data:image/png;base64,") == 2 and "With your ground truth" in html
     md = (out / "report.md").read_text()
-    assert "sparsification" in md and "The checkpoint to keep" in md and "per_scene_real_test.png" in md
-    # the label-free choice: the lowest select_score of the run's log
+    assert "Label-free agreement" in md and "best_student.safetensors records its prediction scale (x1)" in md
+    # the label-free choice is one of the run's checks, and best_student records the scale
     log = [json.loads(x) for x in open(out / "selftrain" / "log.jsonl")]
     scores = {r["step"]: r["select_score"] for r in log if "select_score" in r}
-    assert res["selected_step"] == min(scores, key=scores.get) and 0 in scores  # no anchors: tolerance 0
-    if baselines.have_opencv():
-        assert "hybrid: CST student + SGBM" in md
+    assert set(scores) == {0, 3, 6} and res["selected_step"] in scores
+    assert read_checkpoint_metadata(out / "best_student.safetensors")["extra"]["predict_scale"] == 1.0
 
 
 def test_demo_metrics_recompute_from_predictions_and_gt(quick_demo):
+    """The report's metrics are those of the written maps against the bundled ground truth (the
+    hybrid's: the student's map fused with SGBM by hand)."""
+    from cststereo.engine.demo import demo_pairs
+
     res = json.loads((quick_demo / "metrics.json").read_text())
-    s = build_dataset("motorcycle", scale=0.5)[0]
-    gt, valid = s.disp[0].numpy(), s.valid[0].numpy()
-    pred_dir = quick_demo / "predictions" / "motorcycle"
-    for phase in ("before", "after"):
-        pred = io.read_pfm(pred_dir / f"{s.name}_{phase}.pfm")
-        assert pred.shape == gt.shape == (250, 370)
-        m = disparity_metrics(pred, gt, valid)
-        for k in ("epe", "d1", "bad2", "rmse"):
-            assert m[k] == pytest.approx(res[phase]["motorcycle"][k], rel=1e-6, abs=1e-9), (phase, k)
-    same = np.array_equal(io.read_pfm(pred_dir / f"{s.name}_before.pfm"), io.read_pfm(pred_dir / f"{s.name}_after.pfm"))
-    assert same == (res["selected_step"] == 0)  # "after" is the checkpoint chosen without labels
-    if baselines.have_opencv():  # the hybrid row: the chosen student's prediction fused by hand
-        fused, took = baselines.fuse_sgbm(io.read_pfm(pred_dir / f"{s.name}_after.pfm"), s.left, s.right)
-        m = disparity_metrics(fused, gt, valid)
-        assert m["epe"] == pytest.approx(res["after_fused"]["motorcycle"]["epe"], rel=1e-6)
-        assert float(took.mean()) == pytest.approx(res["after_fused"]["motorcycle"]["sgbm_share"], rel=1e-6)
-    teacher = io.read_pfm(pred_dir / f"{s.name}_after_teacher.pfm")
-    m = disparity_metrics(teacher, gt, valid)
-    assert m["epe"] == pytest.approx(res["after_teacher"]["motorcycle"]["epe"], rel=1e-6)
-    # the held-out real scenes: recomputed from the shipped GT
-    test = build_dataset("folder", root=str(REAL_DEMO / "test"))
-    rows = []
-    for i in range(len(test)):
-        t = test[i]
-        pred = io.read_pfm(quick_demo / "predictions" / "real_test" / f"{t.name}_after.pfm")
-        rows.append(disparity_metrics(pred, t.disp[0].numpy(), t.valid[0].numpy()))
-    assert np.mean([r["bad2"] for r in rows]) == pytest.approx(res["after"]["real_test"]["bad2"], rel=1e-6)
+    rows = {r["method"]: r for r in res["metrics"]}
+    pairs, gts = demo_pairs(2)
+    got: dict[str, list] = {}
+    for (lp, rp), g in zip(pairs, gts):
+        name = Path(lp).stem
+        gt, valid = io.read_disparity(g)
+        left, right = (torch.from_numpy(io.read_image(p, dtype="float32")).permute(2, 0, 1) for p in (lp, rp))
+        maps = {sub: io.read_pfm(quick_demo / sub / f"{name}.pfm") for sub in ("student", "pretrained", "sgbm")}
+        maps["hybrid"] = baselines.fuse_sgbm(maps["student"], left, right)[0]
+        for sub, d in maps.items():
+            got.setdefault(sub, []).append(disparity_metrics(d, gt, valid))
+    for sub, label in (("student", "CST student"), ("pretrained", "pretrained"), ("sgbm", "SGBM (OpenCV)"),
+                       ("hybrid", "student + SGBM where its left-right check passes")):
+        for key, col in (("epe", "EPE px"), ("bad2", "bad-2 %")):
+            assert np.mean([m[key] for m in got[sub]]) == pytest.approx(rows[label][col], abs=1e-3), (sub, key)
 
 
 def test_shipped_real_scenes_match_the_source_folder():
@@ -143,38 +130,6 @@ def test_demo_on_own_pairs_points_to_adapt(capsys):
     assert main(["demo", "--left", "l", "--right", "r", "--out", "x"]) == 1
     err = capsys.readouterr().err
     assert "cststereo adapt --left L --right R --out DIR" in err
-
-
-def test_demo_anchor_resolution(monkeypatch):
-    """anchor=none by default; anchor=sgbm without OpenCV fails before any work."""
-    from cststereo.config import replace
-    from cststereo.engine import demo
-    from cststereo.errors import ConfigError
-
-    assert demo.resolve_anchor(demo.DemoConfig())[0] == "none"
-    def missing(what="SGBM"):
-        raise ConfigError(f"{what} needs OpenCV")
-
-    monkeypatch.setattr(baselines, "require_opencv", missing)
-    with pytest.raises(ConfigError, match="anchor=sgbm needs OpenCV"):
-        demo.resolve_anchor(replace(demo.DemoConfig(), {"anchor": "sgbm"}))
-
-
-def test_demo_datasets_bundled():
-    """The demo's data: the bundled unlabelled scenes (as many as asked, Motorcycle last) with the
-    held-out real scenes as the main set."""
-    from cststereo.config import replace
-    from cststereo.engine import demo
-    from cststereo.errors import ConfigError
-
-    evals, unl, main_key = demo.demo_datasets(replace(demo.DemoConfig(), {"unlabelled": 3}))
-    assert main_key == "real_test" and set(evals) == {"real_test", "motorcycle"}
-    assert [s.name for s in unl] == ["folder", "motorcycle"] and unl[0].kwargs["limit"] == 3
-    assert len(unl[0].build()) == 3
-    evals, unl, main_key = demo.demo_datasets(replace(demo.DemoConfig(), {"unlabelled": 0}))
-    assert [s.name for s in unl] == ["motorcycle"]
-    with pytest.raises(ConfigError, match="unlabelled must be in 0..8"):
-        demo.demo_datasets(replace(demo.DemoConfig(), {"unlabelled": 9}))
 
 
 def test_evaluate_scores_given_predictions_as_it_scores_the_model():

@@ -69,7 +69,6 @@ OUTPUTS = ("selftrain", "student", "pretrained", "sgbm", "figures", "report.html
 
 
 def run(args) -> int:
-    import shutil
     from pathlib import Path
 
     from cststereo.commands._common import list_files, setup_runtime
@@ -86,20 +85,34 @@ def run(args) -> int:
         if len(gts) != len(pairs):
             raise ConfigError(f"--gt gives {len(gts)} files for {len(pairs)} pairs")
     out = Path(args.out)
-    held = [name for name in OUTPUTS if (out / name).exists()]
-    if held and not args.overwrite:
-        raise ConfigError(f"--out {out} already holds the results of an adapt ({', '.join(held)}); give "
-                          "--overwrite to replace them, or another --out")
-    for name in held:
-        shutil.rmtree(out / name) if (out / name).is_dir() else (out / name).unlink()
+    clear_out(out, args.overwrite)
     cfg = AdaptConfig(preset=args.preset, checkpoint=args.checkpoint, budget=args.budget,
                       train_scales=tuple(args.train_scales or ()), predict_scale=args.predict_scale,
                       seed=args.seed, device=args.device or "cpu", selftrain=parse_overrides(args.set))
     result = run_adapt(cfg, pairs, out, gts=gts, progress="lines" if args.no_progress else True)
+    summary(result, out)
+    return 0
+
+
+def clear_out(out, overwrite: bool) -> None:
+    """Refuse an ``out`` that holds an earlier run's results, or remove them with ``overwrite``."""
+    import shutil
+
+    from cststereo.errors import ConfigError
+
+    held = [name for name in OUTPUTS if (out / name).exists()]
+    if held and not overwrite:
+        raise ConfigError(f"--out {out} already holds the results of an earlier run ({', '.join(held)}); give "
+                          "--overwrite to replace them, or another --out")
+    for name in held:
+        shutil.rmtree(out / name) if (out / name).is_dir() else (out / name).unlink()
+
+
+def summary(result: dict, out) -> None:
+    """The run's last lines: the metrics (with ground truth), the budget, where everything is."""
     for row in result.get("metrics", []):
         print(f"{row['method']}: EPE {row['EPE px']:.2f} px, bad-2 {row['bad-2 %']:.1f} %")
     print(f"{result['budget_note']}; {result['seconds'] / 60:.1f} min in all")
     print(f"report: {out / 'report.html'}  outputs: {out}/student, {out}/sgbm, {out}/pretrained")
     print(f"use: cststereo predict -c {out / 'best_student.safetensors'} --left L --right R --out OUT "
           f"(runs at x{result['choice']['predict_scale']:g}, recorded in the checkpoint)")
-    return 0

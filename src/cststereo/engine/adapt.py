@@ -35,7 +35,7 @@ REF_PIXELS = 1.5 ** 2 * 163_870
 # volume; the largest probed disparity at the prediction scale is kept within this share of it
 # (the probe sees a 99th percentile, below the true maximum).
 DISP_SHARE = 0.75
-SCALE_RANGE = (0.25, 2.0)  # prediction scales outside are not offered
+SCALE_RANGE = (0.25, 3.0)  # prediction scales outside are not offered
 SCALE_STEP = 0.05
 METHODS = ("pretrained", "sgbm", "student")
 LABEL = {"pretrained": "pretrained", "sgbm": "SGBM (OpenCV)", "student": "CST student",

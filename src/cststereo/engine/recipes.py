@@ -5,7 +5,8 @@ recipe brings its own data) plus what a user needs around it: a one-line summary
 its unlabelled images are self-trained at and the scale its students predict at, what it needs,
 and where its numbers are recorded. ``cststereo selftrain --preset NAME`` runs one (its scales
 are applied when ``--scale`` is not given), ``cststereo selftrain --list-presets`` prints the
-table that ``docs/recipes.md`` shows, and the demo takes its self-training from ``demo``.
+table that ``docs/recipes.md`` shows, and ``cststereo adapt`` (and the demo, which runs it) takes
+``real-wide``.
 """
 from __future__ import annotations
 
@@ -63,15 +64,6 @@ _RECIPES = (
         "BatchNorm2d frozen, K=20, 200 steps, the images at half and their own size",
         _REAL, train_scales=(0.5, 1.0), predict_scale=1.0, needs="opencv-python-headless; --unlabelled",
         record="docs/anchors.md#with-the-students-batchnorm2d-frozen-200-steps-on-test-3-seeds",
-    ),
-    Recipe(
-        "demo",
-        "the demo's self-training (cststereo demo): raft_stereo_tiny-synth, the paper's filters, K=10, "
-        "240 steps, a label-free check every 40",
-        SelfTrainConfig(init="raft_stereo_tiny-synth", batch_size=4, crop=(96, 192), steps=240, lr=1e-4,
-                        save_every=40, log_every=5, teacher=TeacherConfig(ema_every=10, ema_decay=0.99),
-                        selection=SelectorConfig(images=8, every=40)),
-        needs="--unlabelled (the demo gives its bundled scenes)", record="docs/demo_budget_train.json",
     ),
     Recipe(
         "tiny-target",
