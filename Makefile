@@ -24,7 +24,7 @@ test: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(JOBS) --dist loadgroup
 
 demo: $(STAMP)
-	OMP_NUM_THREADS=$(THREADS) $(BIN)/cststereo demo --out demo_out
+	OMP_NUM_THREADS=$(THREADS) $(BIN)/cststereo demo --out demo_out --overwrite
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -83,3 +83,24 @@ def test_adapt_end_to_end_on_a_real_pair(tmp_path, capsys):
     # the same --out again is refused without --overwrite
     assert main(argv) == 1 and "--overwrite" in capsys.readouterr().err
     shutil.rmtree(out)
+
+
+def test_ground_truth_is_matched_to_the_pairs_by_name_never_by_order(tmp_path, capsys):
+    from cststereo.commands.adapt import _match_gt
+    from cststereo.errors import ConfigError
+
+    for sub, names in (("left", ["a_L", "b_L"]), ("right", ["a_R", "b_R"]), ("gt", ["b", "a"])):
+        (tmp_path / sub).mkdir()
+        for n in names:
+            (tmp_path / sub / f"{n}.{'pfm' if sub == 'gt' else 'png'}").write_bytes(b"x")
+    pairs = [(str(tmp_path / "left" / f"{n}_L.png"), str(tmp_path / "right" / f"{n}_R.png")) for n in "ab"]
+    assert [Path(g).stem for g in _match_gt(pairs, str(tmp_path / "gt"))] == ["a", "b"]  # by the pair's name
+    (tmp_path / "gt" / "a.pfm").rename(tmp_path / "gt" / "c.pfm")
+    with pytest.raises(ConfigError, match="no ground-truth file named like a_L.png"):
+        _match_gt(pairs, str(tmp_path / "gt"))
+    (tmp_path / "gt" / "a_L.pfm").write_bytes(b"x")  # named like the left image
+    with pytest.raises(ConfigError, match=r"1 file\(s\) belong to no pair: .*c\.pfm"):
+        _match_gt(pairs, str(tmp_path / "gt"))
+    # one file for one pair is taken as given, with a note when the names differ
+    assert _match_gt(pairs[:1], str(tmp_path / "gt" / "c.pfm")) == [str(tmp_path / "gt" / "c.pfm")]
+    assert "as given" in capsys.readouterr().err

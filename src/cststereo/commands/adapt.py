@@ -29,7 +29,8 @@ Today's speed: real-wide on 7 pairs of about 450x370 runs its 400 steps in about
 CPU cores; a shorter --budget stops earlier (with fewer steps the student gains less). Needs
 opencv-python-headless (make demo and make test install it). --left/--right take files,
 folders or quoted globs, paired by name as in predict; a right image without a left one is an
-error. --gt (files, folder or glob, one per pair in the same order) is read only to score.
+error. --gt (a file, folder or glob: each pair's named like its left image or like the pair, e.g.
+0001.pfm for 0001_L.png / 0001_R.png; 16-bit PNG as KITTI's value / 256) is read only to score.
 
 Examples:
   cststereo adapt --left my_pairs/left --right my_pairs/right --out adapted
@@ -46,8 +47,8 @@ def add_arguments(p) -> None:
     p.add_argument("--left", required=True, help="your left image(s): file, folder or glob")
     p.add_argument("--right", required=True, help="your right image(s), paired by name as in predict")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--gt", default=None, help="optional ground-truth disparities (file, folder or glob; one per "
-                                              "pair, in the pairs' order), read only to score")
+    p.add_argument("--gt", default=None, help="optional ground-truth disparities (file, folder or glob; named like "
+                                              "each pair's left image or like the pair), read only to score")
     p.add_argument("--budget", type=float, default=60.0, metavar="MIN",
                    help="minutes for the whole command on this machine (default 60); the self-training stops "
                         "when the rest would not fit")
@@ -71,19 +72,14 @@ OUTPUTS = ("selftrain", "student", "pretrained", "sgbm", "figures", "report.html
 def run(args) -> int:
     from pathlib import Path
 
-    from cststereo.commands._common import list_files, setup_runtime
+    from cststereo.commands._common import setup_runtime
     from cststereo.commands.predict import _pairs
     from cststereo.config import parse_overrides
     from cststereo.engine.adapt import AdaptConfig, run_adapt
-    from cststereo.errors import ConfigError
 
     setup_runtime(args)
     pairs = _pairs(args.left, args.right)
-    gts = None
-    if args.gt:
-        gts = [str(g) for g in list_files(args.gt, (".pfm", ".png", ".npy"))]
-        if len(gts) != len(pairs):
-            raise ConfigError(f"--gt gives {len(gts)} files for {len(pairs)} pairs")
+    gts = _match_gt(pairs, args.gt) if args.gt else None
     out = Path(args.out)
     clear_out(out, args.overwrite)
     cfg = AdaptConfig(preset=args.preset, checkpoint=args.checkpoint, budget=args.budget,
@@ -92,6 +88,39 @@ def run(args) -> int:
     result = run_adapt(cfg, pairs, out, gts=gts, progress="lines" if args.no_progress else True)
     summary(result, out)
     return 0
+
+
+def _match_gt(pairs: list[tuple[str, str]], spec: str) -> list[str]:
+    """The ground truth of each pair, named like its left image or like the pair (0001 for
+    0001_L / 0001_R), as the folder reader pairs them; one file for one pair is taken as given.
+    A pair without one, or a file for no pair, is an error naming them (never paired by order)."""
+    import sys
+    from pathlib import Path
+
+    from cststereo.commands._common import list_files
+    from cststereo.data.datasets import match_pairs
+    from cststereo.errors import ConfigError
+
+    files = [Path(g) for g in list_files(spec, (".pfm", ".png", ".npy"))]
+    if len(files) == 1 and len(pairs) == 1:
+        if files[0].stem != Path(pairs[0][0]).stem:
+            print(f"cststereo adapt: note: taking {files[0]} as the ground truth of {pairs[0][0]} as given",
+                  file=sys.stderr)
+        return [str(files[0])]
+    by_stem = {g.stem: g for g in files}
+    lefts, rights = [Path(lp) for lp, _ in pairs], [Path(rp) for _, rp in pairs]
+    named = match_pairs(lefts, rights) or [(q.stem, q, r) for q, r in zip(lefts, rights)]
+    out, missing = [], []
+    for name, left, _ in named:
+        g = by_stem.get(left.stem) or by_stem.get(name)
+        (out if g is not None else missing).append(g if g is not None else left.name)
+    if missing:
+        raise ConfigError(f"--gt: no ground-truth file named like {', '.join(missing[:5])} (its left image's "
+                          f"stem, or the pair's name) among the {len(files)} of {spec!r}")
+    extra = sorted(set(files) - set(out))
+    if extra:
+        raise ConfigError(f"--gt: {len(extra)} file(s) belong to no pair: {', '.join(str(e) for e in extra[:5])}")
+    return [str(g) for g in out]
 
 
 def clear_out(out, overwrite: bool) -> None:
