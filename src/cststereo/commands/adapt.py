@@ -25,8 +25,9 @@ The recommended way to get good disparities for your own rectified stereo pairs,
      the hybrid), metrics.json, and best_student.safetensors, which records its prediction scale:
      `cststereo predict -c OUT/best_student.safetensors ...` then runs it at that scale.
 
-Today's speed: real-wide on 7 pairs of about 450x370 runs its 400 steps in about an hour on 2
-CPU cores; a shorter --budget stops earlier (with fewer steps the student gains less). Needs
+Today's speed: on 7 pairs of about 450x370 the whole command took 25-28 minutes on 2 CPU cores
+(real-wide's 400 steps included); a shorter --budget stops earlier (with fewer steps the student
+gains less). Needs
 opencv-python-headless (make demo and make test install it). --left/--right take files,
 folders or quoted globs, paired by name as in predict; a right image without a left one is an
 error. --gt (a file, folder or glob: each pair's named like its left image or like the pair, e.g.
