@@ -73,15 +73,25 @@ def _normalise(img: torch.Tensor, window: int, floor: float) -> torch.Tensor:
 def pair_error_map(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor,
                    disp_right: torch.Tensor, cfg: SelectionConfig = SelectionConfig()) -> torch.Tensor:
     """Per-pixel error B,1,H,W in [0, cap] of a left/right disparity pair (see the module doc)."""
+    photo, in_bounds = _photometric(left, right, disp_left, cfg)
+    ok = _lr_consistent(disp_left, disp_right, in_bounds, cfg) & torch.isfinite(disp_left)
+    return torch.where(ok, photo, torch.full_like(photo, cfg.cap))
+
+
+def _photometric(left, right, disp_left, cfg: SelectionConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The truncated error B,1,H,W of the locally normalised grey views matched by ``disp_left``,
+    and where the match lies inside the right view."""
     _check_pair(left, right)
     n_l = _normalise(left, cfg.window, cfg.contrast_floor)
     n_r = _normalise(right, cfg.window, cfg.contrast_floor)
     warped_r, in_bounds = warp_right_to_left(n_r, disp_left)
-    photo = (n_l - warped_r).abs().clamp_max(cfg.cap)
+    return (n_l - warped_r).abs().clamp_max(cfg.cap), in_bounds
+
+
+def _lr_consistent(disp_left, disp_right, in_bounds, cfg: SelectionConfig) -> torch.Tensor:
+    """Where the match is inside the right view and passes the left-right check within lrc_tol."""
     d_r_at, _ = warp_right_to_left(disp_right, disp_left)
-    tol = cfg.lrc_abs + cfg.lrc_rel * disp_left.abs()
-    ok = in_bounds & ((disp_left - d_r_at).abs() <= tol) & torch.isfinite(disp_left)
-    return torch.where(ok, photo, torch.full_like(photo, cfg.cap))
+    return in_bounds & ((disp_left - d_r_at).abs() <= cfg.lrc_abs + cfg.lrc_rel * disp_left.abs())
 
 
 def score_prediction(left, right, disp_left, disp_right, cfg: SelectionConfig = SelectionConfig()) -> float:
@@ -116,15 +126,10 @@ def label_free_figures(left: torch.Tensor, right: torch.Tensor, disp_left: torch
     * ``sgbm_agreement``: share of the pixels where SGBM has a checked disparity (finite ``sgbm``)
       at which ``disp_left`` is within ``lrc_tol`` of it.
     """
-    _check_pair(left, right)
-    n_l = _normalise(left, cfg.window, cfg.contrast_floor)
-    n_r = _normalise(right, cfg.window, cfg.contrast_floor)
-    warped_r, in_bounds = warp_right_to_left(n_r, disp_left)
-    photo = (n_l - warped_r).abs().clamp_max(cfg.cap)
+    photo, in_bounds = _photometric(left, right, disp_left, cfg)
     out = {"photometric": float(photo[in_bounds].mean()) if bool(in_bounds.any()) else float("nan")}
     if disp_right is not None:
-        d_r_at, _ = warp_right_to_left(disp_right, disp_left)
-        ok = in_bounds & ((disp_left - d_r_at).abs() <= cfg.lrc_abs + cfg.lrc_rel * disp_left.abs())
+        ok = _lr_consistent(disp_left, disp_right, in_bounds, cfg)
         out["lr_consistency"] = 100.0 * float(ok.float().mean())
     elif checked is not None:
         out["lr_consistency"] = 100.0 * float(checked.float().mean())
