@@ -1,20 +1,31 @@
-"""The paper's Tables 1-3 at small scale: CST ablations on a synthetic source -> target task and
-on the real Motorcycle pair, all from one shared pretrained start with the same budget and seeds.
+"""The paper's Tables 1-3 on a synthetic domain shift with exact ground truth, 3 seeds per row.
 
-Rows (every one a config switch of ``cststereo selftrain``):
-  Table 1  baseline (no self-training); self-training with filter none / hard / soft
-  Table 2  weights from MRPCF only, IPCF only, both (= soft), LRC, DDE
-  Table 3  EMA interval K in {1, 10, 100, 1000, never}
-Each self-training row runs ``--seeds`` seeds for ``--steps`` steps on the unlabelled target
-images (synthetic target training pairs + Motorcycle crops); the final student is evaluated on
-the held-out synthetic target set and on Motorcycle (GT used for evaluation only). Rows that do
-not fit ``--budget-min`` are listed as not run, never estimated. Writes docs/results.md and a JSON.
+One command per table; each merges its rows into ``--out`` (JSON ``{"rows", "verdicts",
+"search"}``) and prints the table. The rows are config switches of ``cststereo selftrain``:
 
-    python benchmarks/ablation.py --threads 2 --seeds 3 --steps 60 --budget-min 45
-    python benchmarks/ablation.py --model selective_igev_tiny --checkpoint runs/selective_tiny/ema.safetensors
+  Table 1  no filter / hard / soft (filters.mode), and the start without self-training
+  Table 2  MRPCF only / IPCF only / both / LRC / DDE (filters.filter, soft weights)
+  Table 3  EMA interval K = 10 / 100 / 1000 / never (teacher.ema_every); a K larger than the run
+           never updates the teacher and is the K = never row, so it is listed as not run
+  search   the start's error on the source and on each candidate target, and the change that plain
+           self-training (no filter) makes on each (which shift lets self-training act)
 
-``--model NAME`` runs the table for another registered model: its start is ``--checkpoint`` (a
-project checkpoint of that model, or the authors' .pth) or else the shipped ``NAME-synth``.
+Every run self-trains the shipped ``FAMILY-synth`` (trained on ``source_wide`` + ``source``) on
+``--n-train`` unlabelled pairs of the target preset and scores on ``--n-test`` held-out pairs of
+it: the student the label-free check selects (the recommended output, ``epe`` / ``bad2``) and the
+last one (``last``). Each seed also reports the final teacher's pseudo-labels on the unlabelled
+pairs, weighted as the row weights them: their EPE where the weight > 0.5, the share of the weight
+on labels more than 2 px wrong, and the AUSE of the weights (ties broken at random).
+
+A pair of rows counts as separated when every seed of one lies below every seed of the other
+(with 3 seeds a row: p = 1/20 that chance orders them so). An ordering of the paper is
+``reproduced`` when all its pairs are separated its way, ``contradicted`` when one is separated the
+other way, else ``inside the noise``; such a pair reports the seeds per row that its difference
+and spread would need (n > 8 s^2 / d^2).
+
+    python benchmarks/ablation.py --table search --family raft_stereo_tiny
+    python benchmarks/ablation.py --table 1 --family raft_stereo_tiny --setting target_weak
+    python benchmarks/ablation.py --table 2 --family selective_igev_tiny --steps 150
 """
 from __future__ import annotations
 
@@ -25,161 +36,304 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from _common import git_commit
+DEFAULT_K = 100  # the project's default and the paper's best K: the row K of Tables 1 and 2
+TABLES = {
+    "1": [("none", {"filters.mode": "none"}), ("hard", {"filters.mode": "hard"}), ("soft", {})],
+    "2": [("mrpcf", {"filters.filter": "mrpcf"}), ("ipcf", {"filters.filter": "ipcf"}), ("both", {}),
+          ("lrc", {"filters.filter": "lrc"}),
+          ("dde", {"filters.filter": "dde", "filters.dde_rule": "percentile"})],
+    "3": [("K=10", {"teacher.ema_every": 10}), ("K=100", {"teacher.ema_every": 100}),
+          ("K=1000", {"teacher.ema_every": 1000}), ("K=never", {"teacher.ema_every": "never"})],
+}
+# the paper's claims, as pairs (a, b) meaning "a has the lower error"
+ORDERINGS = {
+    "1": ("soft < hard < no filter", [("soft", "hard"), ("hard", "none")]),
+    "2": ("both < one filter (MRPCF, IPCF) < LRC < DDE",
+          [("both", "mrpcf"), ("both", "ipcf"), ("mrpcf", "lrc"), ("ipcf", "lrc"), ("lrc", "dde")]),
+    "3": ("K = 100 best", [("K=100", "K=10"), ("K=100", "K=1000"), ("K=100", "K=never")]),
+}
+METRICS = ("epe", "bad2")
 
-ROWS = [
-    # name, table, overrides of SelfTrainConfig (None = no self-training)
-    ("baseline", "1", None),
-    ("ST, no filter", "1", {"filters.mode": "none"}),
-    ("ST, hard filter", "1", {"filters.mode": "hard"}),
-    ("ST, soft filter (CST)", "1,2,3", {}),
-    ("MRPCF only", "2", {"filters.filter": "mrpcf"}),
-    ("IPCF only", "2", {"filters.filter": "ipcf"}),
-    ("LRC", "2", {"filters.filter": "lrc"}),
-    ("DDE", "2", {"filters.filter": "dde", "filters.dde_rule": "percentile"}),
-    ("K = 1", "3", {"ema_every": 1}),
-    ("K = 100", "3", {"ema_every": 100}),
-    ("K = 1000", "3", {"ema_every": 1000}),
-    ("K = never", "3", {"ema_every": "never"}),
-]
-DEFAULT_K = 10  # the CST row's K (Table 3 lists it as K = 10)
+
+def _size(text: str) -> tuple[int, int]:
+    h, _, w = text.partition("x")
+    try:
+        return int(h), int(w)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 128x256; got {text!r}") from None
 
 
-def _score(model, datasets) -> dict:
+def _score(model, dataset) -> dict:
     from cststereo.engine.evaluate import evaluate
 
-    out = {}
-    for key, ds in datasets.items():
-        t = evaluate(model, ds, benchmark=None, progress=False)["tables"]["all"]
-        out[key] = {k: t[k] for k in ("epe", "d1", "bad2")}
-    return out
+    t = evaluate(model, dataset, benchmark=None, progress=False)["tables"]["all"]
+    return {k: float(t[k]) for k in METRICS}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default=None,
-                    help="the pretrained start (default: the shipped <model>-synth)")
-    ap.add_argument("--model", default="raft_stereo_tiny", help="registered model name (default raft_stereo_tiny)")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--teacher-input", choices=["crop", "full"], default="crop",
-                    help="teacher on the student's crops (the paper's Algorithm 1, cheap) or on full images")
-    ap.add_argument("--budget-min", type=float, default=120.0, help="stop starting new rows after this")
-    ap.add_argument("--target", default="target_real", help="synthetic target preset")
-    ap.add_argument("--out", default="docs/results.md")
-    ap.add_argument("--work", default="runs/ablation")
-    ap.add_argument("--rows", default=None,
-                    help="row names to run, separated by ';' (names hold commas), e.g. "
-                         "\"baseline;ST, soft filter (CST)\" (default: all)")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+def label_quality(teacher, dataset, fcfg, n: int, seed: int) -> dict:
+    """The teacher's pseudo-labels on ``n`` labelled images, weighted by ``fcfg``: their EPE where
+    the weight > 0.5, the share of the weight on labels > 2 px wrong, the AUSE of the weights."""
+    from cststereo import metrics as M
+    from cststereo.selftrain.teacher import teacher_pass
 
-    from cststereo.config import replace, to_dict
-    from cststereo.engine.batches import DatasetSpec
-    from cststereo.engine.selftrain import SelfTrainConfig, selftrain
-    from cststereo.models import load_checkpoint, resolve_checkpoint
+    rng = np.random.default_rng(seed)
+    err_kept, n_kept, w_wrong, w_sum, auses = 0.0, 0, 0.0, 0.0, []
+    for i in range(min(n, len(dataset))):
+        s = dataset[i]
+        t = teacher_pass(teacher, s.left[None], s.right[None], fcfg)
+        gt, mask = s.disp[0].numpy(), s.valid[0].numpy() & np.isfinite(s.disp[0].numpy())
+        err = M.abs_error(t.disp[0, 0].numpy(), np.where(mask, gt, 0.0))
+        w = t.weight[0, 0].numpy().astype(np.float64)
+        kept = mask & (w > 0.5)
+        err_kept, n_kept = err_kept + float(err[kept].sum()), n_kept + int(kept.sum())
+        w_wrong += float((w * (err > 2.0))[mask].sum())
+        w_sum += float(w[mask].sum())
+        jitter = w + rng.random(w.shape) * 1e-9  # ties (hard weights, w = 1) in random order
+        auses.append(M.confidence_report(jitter, err, mask)["ause"])
+    return {"label_epe_kept": err_kept / n_kept if n_kept else None,
+            "wrong_weight_share": w_wrong / w_sum if w_sum else None,
+            "weights_ause": float(np.mean(auses))}
 
-    from cststereo.errors import CSTStereoError
 
-    try:
-        init = str(resolve_checkpoint(args.checkpoint or f"{args.model}-synth"))
-        start = load_checkpoint(init, model=args.model)
-    except CSTStereoError as exc:
-        hint = "" if args.checkpoint else (
-            f" (no shipped {args.model}-synth: train one, e.g. `cststereo train --preset tiny-synth-selective "
-            "--out runs/selective_tiny`, and pass --checkpoint runs/selective_tiny/ema.safetensors)")
-        sys.exit(f"ablation: {exc}{hint}")
-    print(f"start: {init} ({start.name}, {start.num_parameters() / 1e6:.2f} M parameters)")
-    size = [160, 320]
-    train_spec = DatasetSpec("synthetic", {"preset": args.target, "n": 48, "size": size, "seed": 1000})
-    test_spec = DatasetSpec("synthetic", {"preset": args.target, "n": 12, "size": size, "seed": 5000})
-    moto = DatasetSpec("motorcycle", {"scale": 0.5})
-    evals = {"synthetic_target": test_spec.build(), "motorcycle": moto.build()}
-    base = SelfTrainConfig.build(init=init, model=args.model, datasets=(DatasetSpec(moto.name, moto.kwargs, 0.5),
-                                                DatasetSpec(train_spec.name, train_spec.kwargs, 0.5)),
-                           batch_size=4, crop=(96, 192), steps=args.steps, ema_every=DEFAULT_K,
-                           save_every=args.steps, log_every=10, teacher_input=args.teacher_input)
-    wanted = None if not args.rows else {r.strip() for r in args.rows.split(";") if r.strip()}
-    unknown = sorted((wanted or set()) - {name for name, _, _ in ROWS})
-    if unknown:
-        sys.exit(f"ablation: unknown row(s) {unknown}; rows: {'; '.join(name for name, _, _ in ROWS)}")
-    t0 = time.time()
-    results, not_run = {}, []
-    for name, table, over in ROWS:
-        if wanted and name not in wanted:
-            continue
-        if over is None:
-            results[name] = {"table": table, "runs": [_score(load_checkpoint(init, model=args.model), evals)],
-                             "seconds": 0.0}
-            continue
-        k = over.get("ema_every", DEFAULT_K)
-        if isinstance(k, int) and k > args.steps:
-            not_run.append(f"{name}: with {args.steps} steps the teacher would never update, which is the "
-                           "K = never row; not run separately")
-            continue
-        runs, t_row = [], time.time()
-        for seed in range(args.seeds):
-            if (time.time() - t0) / 60 > args.budget_min:
-                break
-            cfg = replace(base, {**over, "seed": seed})
-            paths = selftrain(cfg, Path(args.work) / f"{name.replace(' ', '_').replace(',', '')}_s{seed}",
-                              progress=False, tensorboard=False)
-            runs.append(_score(load_checkpoint(paths["student"]), evals))
-            print(f"{name} seed {seed}: {runs[-1]}  ({time.time() - t0:.0f} s)", flush=True)
-        if len(runs) < args.seeds:
-            not_run.append(f"{name} ({len(runs)} of {args.seeds} seeds fitted the budget)" if runs else name)
-            if not runs:
+class Runner:
+    """Self-training runs of one family on one target, each config and seed run once."""
+
+    def __init__(self, args):
+        from cststereo.engine.batches import DatasetSpec
+        from cststereo.models import load_checkpoint, resolve_checkpoint
+
+        self.args = args
+        self.init = str(resolve_checkpoint(f"{args.family}-synth"))
+        self.start = load_checkpoint(self.init)
+        self.done: dict[tuple, dict] = {}
+        self.DatasetSpec = DatasetSpec
+
+    def specs(self, preset: str):
+        a = self.args
+        train = self.DatasetSpec("synthetic", {"preset": preset, "n": a.n_train, "size": list(a.size), "seed": 1000})
+        test = self.DatasetSpec("synthetic", {"preset": preset, "n": a.n_test, "size": list(a.size), "seed": 5000})
+        return train, test
+
+    def run(self, preset: str, overrides: dict, seed: int) -> dict:
+        from cststereo.engine.selftrain import SelfTrainConfig, selftrain
+        from cststereo.models import load_checkpoint
+
+        a = self.args
+        key = (preset, tuple(sorted((k, str(v)) for k, v in overrides.items())), seed)
+        if key in self.done:  # the same config (soft = both = K=100) is one run
+            return self.done[key]
+        train, test = self.specs(preset)
+        checks = max(1, a.steps // 4)
+        cfg = SelfTrainConfig.build(
+            init=self.init, datasets=(train,), batch_size=a.batch, crop=a.crop, steps=a.steps, lr=a.lr,
+            seed=seed, save_every=checks, log_every=max(1, a.steps // 10),
+            **{"teacher.ema_every": DEFAULT_K, "selection.images": min(8, a.n_train), **overrides})
+        name = "_".join(f"{k.split('.')[-1]}-{v}" for k, v in key[1]) or "soft"
+        out = Path(a.work) / a.family / preset / f"{name}_s{seed}"
+        saved = out / "ablation_result.json"
+        from cststereo.config import to_dict
+
+        config = json.loads(json.dumps(to_dict(cfg)))
+        if saved.exists():  # the same run made by another table's command
+            prior = json.loads(saved.read_text())
+            if prior["config"] == config and prior["label_images"] == a.label_images:
+                self.done[key] = prior["result"]
+                return prior["result"]
+        t0 = time.time()
+        paths = selftrain(cfg, out, progress=False, tensorboard=False)
+        seconds = time.time() - t0
+        test_ds = test.build()
+        best = load_checkpoint(paths["best_student"])
+        from cststereo.models import read_checkpoint_metadata
+
+        res = {"seed": seed, **_score(best, test_ds),
+               "selected_step": int(read_checkpoint_metadata(paths["best_student"]).get("step", -1)),
+               "last": _score(load_checkpoint(paths["student"]), test_ds), "seconds": round(seconds, 1)}
+        res.update(label_quality(load_checkpoint(paths["teacher"]), train.build(), cfg.filters,
+                                 a.label_images, seed))
+        self.done[key] = res
+        saved.write_text(json.dumps({"config": config, "label_images": a.label_images, "result": res}))
+        print(f"  {a.family} {preset} {name} seed {seed}: EPE {res['epe']:.3f} bad-2 {res['bad2']:.2f} "
+              f"(last {res['last']['epe']:.3f}) in {seconds:.0f} s", flush=True)
+        return res
+
+
+def separated(a: list[float], b: list[float]) -> int:
+    """-1 when every value of ``a`` is below every value of ``b``, 1 the other way, else 0."""
+    if max(a) < min(b):
+        return -1
+    if max(b) < min(a):
+        return 1
+    return 0
+
+
+def seeds_to_separate(a: list[float], b: list[float]) -> int | None:
+    """Seeds per row for the difference of the means to exceed 2 standard errors (n > 8 s^2 / d^2,
+    s the pooled standard deviation), or None when the means are equal."""
+    d = abs(statistics.mean(a) - statistics.mean(b))
+    s2 = (statistics.variance(a) + statistics.variance(b)) / 2 if min(len(a), len(b)) > 1 else 0.0
+    if d == 0:
+        return None
+    return max(len(a), int(np.floor(8 * s2 / d ** 2)) + 1)
+
+
+def verdicts(rows: list[dict]) -> list[dict]:
+    """Each paper ordering per (family, setting) and metric, from the rows present."""
+    out = []
+    groups = sorted({(r["family"], r["setting"]) for r in rows})
+    for table, (claim, pairs) in ORDERINGS.items():
+        for family, setting in groups:
+            have = {r["row"]: r for r in rows if str(r["table"]) == table and r["family"] == family
+                    and r["setting"] == setting}
+            if not all(p in have for pair in pairs for p in pair):
                 continue
-        results[name] = {"table": table, "runs": runs, "seconds": time.time() - t_row,
-                         "config": {k: v for k, v in to_dict(cfg).items() if k in ("filters", "ema_every", "ema_decay")}}
-    elapsed = time.time() - t0
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).with_suffix(".json").write_text(json.dumps({"results": results, "not_run": not_run,
-                                                               "args": vars(args)}, indent=2))
-    Path(args.out).write_text(render(results, not_run, args, elapsed, git_commit()))
-    print(f"wrote {args.out} ({elapsed / 60:.1f} min)")
+            for metric in METRICS:
+                vals = {k: [s[metric] for s in r["seeds"]] for k, r in have.items()}
+                details, signs = [], []
+                for lo, hi in pairs:
+                    sign = separated(vals[lo], vals[hi])
+                    signs.append(sign)
+                    details.append({"pair": f"{lo} < {hi}", "means": [round(statistics.mean(vals[lo]), 4),
+                                                                     round(statistics.mean(vals[hi]), 4)],
+                                    "separated": {-1: "as claimed", 1: "the other way", 0: "no"}[sign],
+                                    **({"seeds_to_separate": seeds_to_separate(vals[lo], vals[hi])}
+                                       if sign == 0 else {})})
+                verdict = ("contradicted" if 1 in signs else "reproduced" if all(s == -1 for s in signs)
+                           else "inside the noise")
+                out.append({"table": int(table), "family": family, "setting": setting, "metric": metric,
+                            "ordering": claim, "verdict": verdict, "pairs": details})
+    return out
 
 
 def _cell(vals: list[float]) -> str:
     if len(vals) == 1:
-        return f"{vals[0]:.2f}"
-    return f"{statistics.mean(vals):.2f} ± {statistics.stdev(vals):.2f}"
+        return f"{vals[0]:.3f}"
+    return f"{statistics.mean(vals):.3f} ± {statistics.stdev(vals):.3f}"
 
 
-def render(results: dict, not_run: list[str], args, elapsed: float, commit: str) -> str:
-    lines = ["# Ablations at small scale (paper Tables 1-3)", "",
-             f"Command: `python benchmarks/ablation.py --threads {args.threads} --seeds {args.seeds} "
-             f"--steps {args.steps} --budget-min {args.budget_min:g} --target {args.target}`  ",
-             f"Commit: `{commit}`; runtime {elapsed / 60:.1f} min on {args.threads} CPU thread(s); start: `{args.checkpoint or args.model + '-synth'}`.  ",
-             f"Each self-training row: {args.steps} steps, batch 4 crops of 96x192, lr 1e-4 one-cycle, "
-             f"EMA lambda 0.99, K = {DEFAULT_K} unless the row says otherwise, scales 1.5/1/0.75, teacher on "
-             f"the {'crops' if args.teacher_input == 'crop' else 'full images'}; unlabelled "
-             f"data = Motorcycle (half size) crops + 48 synthetic `{args.target}` pairs (160x320), half of "
-             "each batch from each. Evaluation: the final student (no checkpoint selection) on 12 held-out "
-             "synthetic target pairs and on Motorcycle at 250x370 (GT for evaluation only).",
-             "Cells: mean ± sample standard deviation over seeds (seed = crops, augmentation and sampling; "
-             "the pretrained start is shared). A difference smaller than the spread is no difference.", ""]
-    for table, title in (("1", "Table 1: filtering"), ("2", "Table 2: which filter (soft weights)"),
-                         ("3", "Table 3: EMA interval K")):
-        lines += [f"## {title}", "", "| row | seeds | synthetic EPE | synthetic bad-2 % | Motorcycle EPE | "
-                  "Motorcycle bad-2 % | Motorcycle D1 % |", "|---|---|---|---|---|---|---|"]
-        for name, r in results.items():
-            if table not in r["table"].split(","):
-                continue
-            label = f"{name} (K = {DEFAULT_K})" if table == "3" and name.startswith("ST, soft") else name
-            col = lambda d, k: _cell([run[d][k] for run in r["runs"]])  # noqa: E731
-            lines.append(f"| {label} | {len(r['runs'])} | {col('synthetic_target', 'epe')} | "
-                         f"{col('synthetic_target', 'bad2')} | {col('motorcycle', 'epe')} | "
-                         f"{col('motorcycle', 'bad2')} | {col('motorcycle', 'd1')} |")
-        lines.append("")
-        if table == "1" and "baseline" in results:
-            lines += ["The baseline has no spread: it is one deterministic evaluation of the shared start.", ""]
-    if not_run:
-        lines += ["## Not run", ""] + [f"- {n}" for n in not_run] + [""]
+def render(rows: list[dict], table: str) -> str:
+    lines = ["| family | setting | row | seeds | EPE | bad-2 % | last EPE | label EPE (w > 0.5) | "
+             "weight on > 2 px labels | AUSE of weights |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if str(r["table"]) != table:
+            continue
+        s = r["seeds"]
+
+        def col(key, sub=None):
+            vals = [(x[sub][key] if sub in x else None) if sub else x.get(key) for x in s]
+            return "-" if any(v is None for v in vals) else _cell(vals)
+
+        lines.append(f"| {r['family']} | {r['setting']} | {r['row']} | {len(s)} | {col('epe')} | {col('bad2')} | "
+                     f"{col('epe', 'last')} | {col('label_epe_kept')} | {col('wrong_weight_share')} | "
+                     f"{col('weights_ause')} |")
     return "\n".join(lines)
+
+
+def table_rows(runner: Runner, table: str, setting: str) -> tuple[list[dict], list[str]]:
+    a = runner.args
+    rows, not_run = [], []
+    if table == "1":
+        _, test = runner.specs(setting)
+        rows.append({"table": 1, "family": a.family, "setting": setting, "row": "start",
+                     "seeds": [{"seed": None, **_score(runner.start, test.build())}]})
+    for name, over in TABLES[table]:
+        k = over.get("teacher.ema_every")
+        if isinstance(k, int) and k >= a.steps:
+            not_run.append(f"{name}: with {a.steps} steps the teacher never updates, which is the K=never row")
+            continue
+        seeds = [runner.run(setting, over, seed) for seed in range(a.seeds)]
+        rows.append({"table": int(table), "family": a.family, "setting": setting, "row": name,
+                     "overrides": over, "seeds": seeds})
+    return rows, not_run
+
+
+def search_rows(runner: Runner, presets: list[str]) -> list[dict]:
+    a = runner.args
+    out = []
+    _, source = runner.specs("source")
+    src = _score(runner.start, source.build())
+    for preset in presets:
+        _, test = runner.specs(preset)
+        start = _score(runner.start, test.build())
+        seeds = [runner.run(preset, {"filters.mode": "none"}, seed) for seed in range(a.seeds)]
+        change = {m: [s[m] - start[m] for s in seeds] for m in METRICS}
+        beyond = {m: bool(min(abs(c) for c in change[m]) > (statistics.stdev(change[m]) if len(seeds) > 1 else 0)
+                          and (max(change[m]) < 0 or min(change[m]) > 0)) for m in METRICS}
+        out.append({"family": a.family, "target": preset, "source": src, "start": start, "no_filter": seeds,
+                    "change": {m: round(statistics.mean(v), 4) for m, v in change.items()},
+                    "beyond_seed_spread": beyond})
+        print(f"search {a.family} {preset}: start EPE {start['epe']:.3f} (source {src['epe']:.3f}), "
+              f"no filter {statistics.mean(s['epe'] for s in seeds):.3f}; change beyond the spread: {beyond}",
+              flush=True)
+    return out
+
+
+def merge(path: Path, rows: list[dict], search: list[dict], args) -> dict:
+    data = json.loads(path.read_text()) if path.exists() else {}
+    old = data.get("rows", [])
+    keys = {(r["table"], r["family"], r["setting"], r["row"]) for r in rows}
+    merged = [r for r in old if (r["table"], r["family"], r["setting"], r["row"]) not in keys] + rows
+    old_search = [s for s in data.get("search", []) if (s["family"], s["target"]) not in
+                  {(x["family"], x["target"]) for x in search}]
+    runs = data.get("runs", [])
+    runs.append({k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()})
+    out = {"rows": merged, "verdicts": verdicts(merged), "search": old_search + search, "runs": runs}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--table", choices=["1", "2", "3", "search"], required=True)
+    ap.add_argument("--family", default="raft_stereo_tiny", choices=["raft_stereo_tiny", "selective_igev_tiny"],
+                    help="the shipped FAMILY-synth is the start")
+    ap.add_argument("--setting", default="target_weak", help="the synthetic target preset (Tables 1-3)")
+    ap.add_argument("--presets", default="target_weak,target_blur,target_real",
+                    help="--table search: the candidate targets, comma-separated")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--size", type=_size, default=(128, 256), help="image size HxW of the synthetic pairs")
+    ap.add_argument("--crop", type=_size, default=(96, 192), help="the student's crop HxW")
+    ap.add_argument("--n-train", type=int, default=32, help="unlabelled target pairs")
+    ap.add_argument("--n-test", type=int, default=16, help="held-out target pairs scored")
+    ap.add_argument("--label-images", type=int, default=8, help="unlabelled pairs whose labels are scored")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default="docs/experiments/ablations.json")
+    ap.add_argument("--work", default="runs/ablation")
+    args = ap.parse_args(argv)
+    if args.seeds < 1 or args.steps < 1:
+        ap.error("--seeds and --steps must be >= 1")
+    if args.crop[0] > args.size[0] or args.crop[1] > args.size[1]:
+        ap.error(f"--crop {args.crop} must fit inside --size {args.size}")
+    torch.set_num_threads(args.threads)
+    from cststereo.data.synthetic.presets import PRESETS
+
+    wanted = args.presets.split(",") if args.table == "search" else [args.setting]
+    unknown = [p for p in wanted if p not in PRESETS]
+    if unknown:
+        ap.error(f"unknown synthetic preset(s) {unknown}; known: {', '.join(PRESETS)}")
+    t0 = time.time()
+    runner = Runner(args)
+    if args.table == "search":
+        rows, not_run, search = [], [], search_rows(runner, wanted)
+    else:
+        (rows, not_run), search = table_rows(runner, args.table, args.setting), []
+    data = merge(Path(args.out), rows, search, args)
+    if rows:
+        print(render(data["rows"], args.table))
+    for v in data["verdicts"]:
+        if str(v["table"]) == args.table and v["family"] == args.family:
+            print(f"Table {v['table']} {v['family']} {v['setting']} {v['metric']}: {v['ordering']}: {v['verdict']}")
+    for line in not_run:
+        print(f"not run: {line}")
+    print(f"wrote {args.out} ({(time.time() - t0) / 60:.1f} min)")
+    return 0
 
 
 if __name__ == "__main__":

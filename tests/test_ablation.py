@@ -1,0 +1,93 @@
+"""benchmarks/ablation.py: the verdict rule on hand-made rows, and each table's command end to end
+at a tiny size (rows, schema, shared runs, and the label scores against an independent evaluation)."""
+import json
+
+import pytest
+
+from _scripts import load_script
+
+abl = load_script("benchmarks/ablation.py")
+
+TINY = ["--seeds", "1", "--size", "64x128", "--crop", "48x96", "--n-train", "3", "--n-test", "2",
+        "--label-images", "2", "--batch", "2", "--threads", "1"]
+
+
+def _row(table, row, epes, family="f", setting="s"):
+    return {"table": table, "family": family, "setting": setting, "row": row,
+            "seeds": [{"epe": e, "bad2": 10 * e} for e in epes]}
+
+
+def test_separation_is_every_seed_of_one_row_below_every_seed_of_the_other():
+    assert abl.separated([1.0, 1.1, 1.2], [1.3, 1.4, 1.5]) == -1
+    assert abl.separated([1.3, 1.4, 1.5], [1.0, 1.1, 1.2]) == 1
+    assert abl.separated([1.0, 1.3, 1.2], [1.25, 1.4, 1.5]) == 0
+    # d = 0.1, pooled variance 0.01: n > 8 * 0.01 / 0.01 = 8 -> 9 seeds
+    assert abl.seeds_to_separate([1.0, 1.1, 1.2], [1.1, 1.2, 1.3]) == 9
+    assert abl.seeds_to_separate([1.0, 1.1], [1.0, 1.1]) is None
+
+
+def test_verdicts_reproduced_contradicted_and_inside_the_noise():
+    rows = [_row(1, "soft", [1.0, 1.1, 1.05]), _row(1, "hard", [1.2, 1.3, 1.25]),
+            _row(1, "none", [1.4, 1.5, 1.45])]
+    v = {x["metric"]: x for x in abl.verdicts(rows)}
+    assert v["epe"]["verdict"] == v["bad2"]["verdict"] == "reproduced"
+    assert v["epe"]["ordering"] == "soft < hard < no filter"
+    rows[2] = _row(1, "none", [0.8, 0.85, 0.9])  # no filter beats hard: contradicted
+    assert abl.verdicts(rows)[0]["verdict"] == "contradicted"
+    rows[2] = _row(1, "none", [1.2, 1.6, 1.3])  # overlaps hard
+    v = abl.verdicts(rows)[0]
+    assert v["verdict"] == "inside the noise"
+    assert v["pairs"][1]["separated"] == "no" and v["pairs"][1]["seeds_to_separate"] >= 3
+    # an ordering is judged only where all its rows exist, per family and setting
+    assert abl.verdicts(rows[:2]) == []
+    assert {x["family"] for x in abl.verdicts(rows + [_row(1, "soft", [1.0], family="g")])} == {"f"}
+
+
+@pytest.mark.slow
+def test_each_table_runs_end_to_end_and_scores_what_it_says(tmp_path, capsys):
+    import numpy as np
+
+    from cststereo.engine.evaluate import evaluate
+    from cststereo.models import load_checkpoint
+
+    out, work = tmp_path / "ablations.json", tmp_path / "work"
+    common = TINY + ["--out", str(out), "--work", str(work), "--family", "raft_stereo_tiny"]
+    assert abl.main(["--table", "1", "--steps", "3"] + common) == 0
+    data = json.loads(out.read_text())
+    rows = {r["row"]: r for r in data["rows"]}
+    assert set(rows) == {"start", "none", "hard", "soft"}
+    for r in rows.values():
+        assert r["table"] == 1 and r["setting"] == "target_weak" and r["family"] == "raft_stereo_tiny"
+        assert all({"epe", "bad2"} <= set(s) for s in r["seeds"])
+    runner = abl.Runner(abl.main.__globals__["argparse"].Namespace(
+        family="raft_stereo_tiny", n_train=3, n_test=2, size=(64, 128)))
+    train, test = runner.specs("target_weak")
+    start = evaluate(load_checkpoint("raft_stereo_tiny-synth"), test.build(), benchmark=None, progress=False)
+    assert rows["start"]["seeds"][0]["epe"] == pytest.approx(start["tables"]["all"]["epe"], rel=1e-6)
+    # with no filter every weight is 1: the labels' scores are the final teacher's EPE and bad-2
+    seed0 = rows["none"]["seeds"][0]
+    teacher = load_checkpoint(work / "raft_stereo_tiny" / "target_weak" / "mode-none_s0" / "teacher.safetensors")
+    ds = train.build()
+    preds = evaluate(teacher, ds, benchmark=None, progress=False, limit=2, keep_predictions=True)["predictions"]
+    err = np.concatenate([np.abs(preds[ds[i].name] - ds[i].disp[0].numpy())[ds[i].valid[0].numpy()]
+                          for i in range(2)])
+    assert seed0["label_epe_kept"] == pytest.approx(float(err.mean()), rel=1e-4)
+    assert seed0["wrong_weight_share"] == pytest.approx(float((err > 2).mean()), rel=1e-4)
+    assert rows["soft"]["seeds"][0]["wrong_weight_share"] < seed0["wrong_weight_share"]
+    assert np.isfinite(rows["soft"]["seeds"][0]["weights_ause"])
+
+    # Table 2 reuses Table 1's soft run (the same config) for its "both" row, and adds its own
+    assert abl.main(["--table", "2", "--steps", "3"] + common) == 0
+    data = json.loads(out.read_text())
+    rows2 = {r["row"]: r for r in data["rows"] if r["table"] == 2}
+    assert set(rows2) == {"mrpcf", "ipcf", "both", "lrc", "dde"}
+    assert rows2["both"]["seeds"] == rows["soft"]["seeds"]
+    assert rows2["lrc"]["seeds"][0]["epe"] != rows2["both"]["seeds"][0]["epe"]
+    assert {(v["table"], v["metric"]) for v in data["verdicts"]} == {(1, "epe"), (1, "bad2"), (2, "epe"), (2, "bad2")}
+
+    # Table 3: a K at least the run's length is the K = never row, listed as not run
+    assert abl.main(["--table", "3", "--steps", "12"] + common) == 0
+    printed = capsys.readouterr().out
+    assert "not run: K=100" in printed and "not run: K=1000" in printed
+    rows3 = {r["row"] for r in json.loads(out.read_text())["rows"] if r["table"] == 3}
+    assert rows3 == {"K=10", "K=never"}
