@@ -428,6 +428,41 @@ def test_real_preset_self_trains_with_anchors_at_two_scales(tmp_path, capsys):
     assert step and 0 < step[0]["anchor_frac"] <= 1
 
 
+def test_anchor_fill_keeps_or_drops_the_teachers_labels_where_sgbm_has_none():
+    """anchor.fill: anchored pixels take the anchor with anchor.weight either way; elsewhere the
+    teacher's label keeps its filter weight ("teacher") or gets weight 0 ("none": anchors alone),
+    also through the pseudo-labeller a run uses."""
+    from cststereo.models import create_model
+    from cststereo.selftrain.anchors import with_anchor
+    from cststereo.selftrain.ema import EMATeacher
+    from cststereo.selftrain.labels import PseudoLabeller
+
+    maps = {"disp": torch.full((1, 2, 3), 5.0), "weight": torch.tensor([[[0.2, 0.9, 0.4], [0.7, 0.1, 0.6]]])}
+    anchor = torch.tensor([[[7.0, float("nan"), 8.0], [float("nan"), 9.0, float("nan")]]])
+    ok = torch.isfinite(anchor)
+    for fill, rest in (("teacher", maps["weight"]), ("none", torch.zeros(1, 2, 3))):
+        out = with_anchor(maps, anchor, 2.0, fill)
+        assert torch.equal(out["disp"], torch.where(ok, anchor, maps["disp"]))
+        assert torch.equal(out["weight"], torch.where(ok, torch.full_like(rest, 2.0), rest))
+        assert torch.equal(out["anchored"], ok.float())
+    with pytest.raises(ConfigError, match="anchor.fill: 'sgbm' is not one of 'teacher', 'none'"):
+        SelfTrainConfig.build(**{"anchor.fill": "sgbm"})
+
+    torch.manual_seed(0)
+    teacher = EMATeacher(create_model("raft_stereo_tiny"), every="never")
+    left, right = torch.rand(3, 32, 64) * 255, torch.rand(3, 32, 64) * 255
+    big = torch.full((1, 32, 64), float("nan"))
+    big[..., :16] = 3.0
+    weights = {}
+    for fill in ("teacher", "none"):
+        lab = PseudoLabeller(teacher, FilterConfig(scales=(1.0,), iters=2, mode="none"), torch.device("cpu"),
+                             anchor="sgbm", anchor_fill=fill)
+        lab.anchor_for = lambda *a, **k: big
+        weights[fill] = lab(("d", 0), left, right)["weight"]
+    assert torch.equal(weights["teacher"], torch.ones(1, 32, 64))  # mode none: the teacher's w = 1
+    assert torch.equal(weights["none"], torch.isfinite(big).float())
+
+
 def test_small_images_are_enlarged_to_cover_the_crop():
     from cststereo.engine.selftrain import _cover_crop
     from cststereo.types import StereoSample

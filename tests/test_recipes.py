@@ -102,7 +102,7 @@ def test_flat_keys_are_aliases_of_the_grouped_ones():
     assert b.tolerance == 0.1 and replace(base, {"anchor": "sgbm"}).tolerance == 0.01
     assert set(to_dict(b)) == {f for f in to_dict(base)}  # grouped: no flat key comes back
     assert not set(FLAT_ALIASES) - {"anchor"} & set(to_dict(b))
-    with pytest.raises(ConfigError, match="unknown config key 'anchor.uniquenes'.*allowed: method, uniqueness, weight"):
+    with pytest.raises(ConfigError, match="unknown config key 'anchor.uniquenes'.*allowed: fill, method, uniqueness, weight"):
         replace(base, {"anchor.uniquenes": 3})
     with pytest.raises(ConfigError, match="anchor.uniqueness is SGBM's uniqueness ratio"):
         replace(base, {"anchor_uniqueness": 101})

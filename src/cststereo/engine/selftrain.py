@@ -95,8 +95,8 @@ class SelfTrainStep:
         self.unlabelled, self.labelled = unlabelled, labelled
         t, a = cfg.teacher, cfg.anchor
         self.labeller = PseudoLabeller(teacher, cfg.filters, device, cache=t.cache, anchor=a.method,
-                                       anchor_weight=a.weight, compile=t.compile, max_pixels=t.max_pixels,
-                                       anchor_uniqueness=a.uniqueness, batch_pixels=t.batch_pixels, phases=phases)
+                                       anchor_weight=a.weight, anchor_fill=a.fill, compile=t.compile,
+                                       max_pixels=t.max_pixels, anchor_uniqueness=a.uniqueness, batch_pixels=t.batch_pixels, phases=phases)
         self.iters = cfg.train_iters or unwrap(student).train_iters
         self.dist = dist
 
@@ -193,7 +193,8 @@ class SelfTrainStep:
             maps = [p[4] for p in parts]
         else:
             maps = self._crop_teacher(left, right)
-            maps = [m if p[4] is None else with_anchor(m, p[4]["anchor"], self.cfg.anchor.weight)
+            maps = [m if p[4] is None else with_anchor(m, p[4]["anchor"], self.cfg.anchor.weight,
+                                                       self.cfg.anchor.fill)
                     for m, p in zip(maps, parts)]
         target = torch.stack([m["disp"] for m in maps])  # B,1,h,w
         weight = torch.stack([m["weight"] for m in maps])

@@ -421,7 +421,7 @@ RESUME_MAY_CHANGE = ("steps", "device", "max_nonfinite_in_a_row", "selection.sto
 # Keys added after runs were saved without them: a saved config lacking one ran with this value.
 ADDED_KEYS = {"amp": "none", "max_nonfinite_in_a_row": 10, "compile_teacher": False, "schedule_pad": 100,
               "freeze_bn": False, "mask_out_of_view": False, "anchor_uniqueness": 10, "volume_max_disp": 0,
-              "teacher.precompute": False, "selection.after": 0.0}
+              "teacher.precompute": False, "selection.after": 0.0, "anchor.fill": "teacher"}
 
 
 def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:

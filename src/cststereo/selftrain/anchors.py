@@ -28,11 +28,15 @@ class AnchorConfig:
         ambiguous matches (fewer, cleaner anchors; the teacher labels the pixels left out). 10 is
         the SGBM baseline's setting; 30 (42 % fewer wrong anchors) gained a little on `train` and
         lost on `test` (docs/anchors.md "Stricter anchors").
+    fill: what trains the pixels SGBM leaves without an anchor: "teacher" (its label with the
+        filter's weight, the recipes) or "none" (weight 0: the anchors alone, an ablation that
+        measures what the teacher's labels add).
     """
 
     method: Literal["none", "sgbm"] = "none"
     weight: float = 1.0
     uniqueness: int = 10
+    fill: Literal["teacher", "none"] = "teacher"
 
     def __post_init__(self) -> None:
         if self.method != "none" and not self.weight > 0:
@@ -56,10 +60,13 @@ def sgbm_anchor(left: torch.Tensor, right: torch.Tensor, max_disp: float, unique
     return torch.from_numpy(sgbm_views(left, right, max_disp, fill=False, uniqueness=uniqueness))[None]
 
 
-def with_anchor(maps: dict[str, torch.Tensor], anchor: torch.Tensor, weight: float) -> dict[str, torch.Tensor]:
+def with_anchor(maps: dict[str, torch.Tensor], anchor: torch.Tensor, weight: float,
+                fill: str = "teacher") -> dict[str, torch.Tensor]:
     """Teacher maps with the pseudo-label replaced by ``anchor`` where it is finite (weight
-    ``weight`` there); adds ``anchored`` (1 where replaced)."""
+    ``weight`` there); adds ``anchored`` (1 where replaced). Elsewhere the teacher's weight stays
+    (``fill="teacher"``) or is 0 (``fill="none"``)."""
     anchor = anchor.to(maps["disp"].device)
     ok = torch.isfinite(anchor)
+    rest = maps["weight"] if fill == "teacher" else torch.zeros_like(maps["weight"])
     return {**maps, "disp": torch.where(ok, anchor, maps["disp"]), "anchored": ok.float(),
-            "weight": torch.where(ok, torch.full_like(maps["weight"], weight), maps["weight"])}
+            "weight": torch.where(ok, torch.full_like(rest, weight), rest)}

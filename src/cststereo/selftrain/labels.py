@@ -80,7 +80,7 @@ class PseudoLabeller:
     """Teacher pseudo-labels per full image, cached by (dataset, index, teacher version)."""
 
     def __init__(self, teacher: EMATeacher, cfg: FilterConfig, device: torch.device, cache: bool = True,
-                 anchor: str = "none", anchor_weight: float = 1.0, compile: bool = False,
+                 anchor: str = "none", anchor_weight: float = 1.0, anchor_fill: str = "teacher", compile: bool = False,
                  max_pixels: int = 0, anchor_uniqueness: int = 10, batch_pixels: int = 0, phases=None):
         from cststereo.engine.phases import Phases
 
@@ -94,7 +94,7 @@ class PseudoLabeller:
         self.cfg = cfg
         self.device = device
         self.cache_enabled = cache
-        self.anchor, self.anchor_weight = anchor, float(anchor_weight)
+        self.anchor, self.anchor_weight, self.anchor_fill = anchor, float(anchor_weight), anchor_fill
         self.anchor_uniqueness = int(anchor_uniqueness)
         self._cache: dict[tuple, dict[str, torch.Tensor]] = {}
         self._pending: dict[tuple, dict[str, torch.Tensor]] = {}  # prefetched, used by the next call
@@ -121,7 +121,8 @@ class PseudoLabeller:
                 self._cache[full_key] = maps
         if self.anchor == "none":
             return maps
-        return with_anchor(maps, self.anchor_for(key, left, right, maps["disp"]), self.anchor_weight)
+        return with_anchor(maps, self.anchor_for(key, left, right, maps["disp"]), self.anchor_weight,
+                           self.anchor_fill)
 
     def _full_key(self, key: tuple, left: torch.Tensor) -> tuple:
         if self.teacher.version != self._version:  # the teacher moved: every cached label is stale
