@@ -7,6 +7,10 @@ One command per table; each merges its rows into ``--out`` (JSON ``{"rows", "ver
   Table 2  MRPCF only / IPCF only / both / LRC / DDE (filters.filter, soft weights)
   Table 3  EMA interval K = 10 / 100 / 1000 / never (teacher.ema_every); a K larger than the run
            never updates the teacher and is the K = never row, so it is listed as not run
+  recipe   CST's parts inside the recipe that beats SGBM (``cststereo adapt`` on a split of real
+           scenes, its ground truth read only to score): the recipe (SGBM anchors, soft weights of a
+           frozen teacher's labels elsewhere), no filter, hard, the EMA teacher (K = 20, 50), and
+           the anchors alone (anchor.fill=none); the start and SGBM as reference rows
   search   the start's error on the source and on each candidate target, and the change that plain
            self-training (no filter) makes on each (which shift lets self-training act)
 
@@ -26,6 +30,7 @@ and spread would need (n > 8 s^2 / d^2).
     python benchmarks/ablation.py --table search --family raft_stereo_tiny
     python benchmarks/ablation.py --table 1 --family raft_stereo_tiny --setting target_weak
     python benchmarks/ablation.py --table 2 --family selective_igev_tiny --steps 150
+    python benchmarks/ablation.py --table recipe --root ../shared/data/real --split test
 """
 from __future__ import annotations
 
@@ -55,6 +60,14 @@ ORDERINGS = {
           [("both", "mrpcf"), ("both", "ipcf"), ("mrpcf", "lrc"), ("ipcf", "lrc"), ("lrc", "dde")]),
     "3": ("K = 100 best", [("K=100", "K=10"), ("K=100", "K=1000"), ("K=100", "K=never")]),
 }
+# CST's parts inside the recipe that beats SGBM (``cststereo adapt``, preset real-wide: SGBM anchors,
+# soft weights of a frozen teacher's labels elsewhere), each row one change of it
+RECIPE_ROWS = [("recipe", []), ("none", ["--set", "filters.mode=none"]), ("hard", ["--set", "filters.mode=hard"]),
+               ("K=20", ["--set", "teacher.ema_every=20"]), ("K=50", ["--set", "teacher.ema_every=50"]),
+               ("anchors alone", ["--set", "anchor.fill=none"])]
+ORDERINGS["recipe"] = ("with anchors: soft (the recipe) < hard < no filter, and the teacher's labels help "
+                       "(recipe < anchors alone)",
+                       [("recipe", "hard"), ("hard", "none"), ("recipe", "anchors alone")])
 METRICS = ("epe", "bad2")
 
 
@@ -203,7 +216,7 @@ def verdicts(rows: list[dict]) -> list[dict]:
                                        if sign == 0 else {})})
                 verdict = ("contradicted" if 1 in signs else "reproduced" if all(s == -1 for s in signs)
                            else "inside the noise")
-                out.append({"table": int(table), "family": family, "setting": setting, "metric": metric,
+                out.append({"table": int(table) if table.isdigit() else table, "family": family, "setting": setting, "metric": metric,
                             "ordering": claim, "verdict": verdict, "pairs": details})
     return out
 
@@ -250,6 +263,47 @@ def table_rows(runner: Runner, table: str, setting: str) -> tuple[list[dict], li
     return rows, not_run
 
 
+def recipe_rows(args) -> list[dict]:
+    """The recipe table: ``cststereo adapt`` on the split's scenes of ``--root`` (ground truth read
+    only to score), once per row and seed; the selected student's EPE / bad-2, and the start and
+    SGBM of the first run as reference rows."""
+    import shlex
+    import tempfile
+
+    from adapt_real import split_folders
+    from cststereo.cli import main as cli
+
+    setting = f"real {args.split}" + (f" (every {args.every})" if args.every > 1 else "")
+    extra = shlex.split(args.adapt_args)
+    rows, refs = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        left, right, disp = split_folders(Path(args.root), args.split, Path(tmp), args.every)
+        for name, over in RECIPE_ROWS:
+            seeds = []
+            for seed in range(args.seeds):
+                out = Path(args.work) / "recipe" / f"{name.replace(' ', '-')}_s{seed}"
+                argv = ["adapt", "--left", str(left), "--right", str(right), "--gt", str(disp), "--out", str(out),
+                        "--seed", str(seed), "--threads", str(args.threads), "--no-progress", "--overwrite",
+                        *over, *extra]
+                marker, made = out / "ablation_run.json", {"seed": seed, "args": over + extra}
+                if not (marker.exists() and json.loads(marker.read_text()) == made):  # else: made before
+                    if cli(argv):
+                        raise SystemExit(f"ablation: cststereo adapt failed for row {name!r} seed {seed}")
+                    marker.write_text(json.dumps(made))
+                res = json.loads((out / "metrics.json").read_text())
+                by = {r["method"]: r for r in res["metrics"]}
+                seeds.append({"seed": seed, "epe": by["CST student"]["EPE px"], "bad2": by["CST student"]["bad-2 %"],
+                              "minutes": round(res["seconds"] / 60, 2)})
+                for ref, label in (("start", "pretrained"), ("SGBM", "SGBM (OpenCV)")):
+                    refs.setdefault(ref, {"seed": None, "epe": by[label]["EPE px"], "bad2": by[label]["bad-2 %"]})
+                print(f"  recipe {name} seed {seed}: EPE {seeds[-1]['epe']:.3f} bad-2 {seeds[-1]['bad2']:.2f} "
+                      f"({seeds[-1]['minutes']:.1f} min)", flush=True)
+            rows.append({"table": "recipe", "family": "selective_igev_tiny", "setting": setting, "row": name,
+                         "overrides": over, "seeds": seeds})
+    return [{"table": "recipe", "family": "selective_igev_tiny", "setting": setting, "row": ref, "seeds": [v]}
+            for ref, v in refs.items()] + rows
+
+
 def search_rows(runner: Runner, presets: list[str]) -> list[dict]:
     a = runner.args
     out = []
@@ -288,7 +342,7 @@ def merge(path: Path, rows: list[dict], search: list[dict], args) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--table", choices=["1", "2", "3", "search"], required=True)
+    ap.add_argument("--table", choices=["1", "2", "3", "recipe", "search"], required=True)
     ap.add_argument("--family", default="raft_stereo_tiny", choices=["raft_stereo_tiny", "selective_igev_tiny"],
                     help="the shipped FAMILY-synth is the start")
     ap.add_argument("--setting", default="target_weak", help="the synthetic target preset (Tables 1-3)")
@@ -303,6 +357,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-train", type=int, default=32, help="unlabelled target pairs")
     ap.add_argument("--n-test", type=int, default=16, help="held-out target pairs scored")
     ap.add_argument("--label-images", type=int, default=8, help="unlabelled pairs whose labels are scored")
+    ap.add_argument("--root", default=None, help="--table recipe: a folder of real scenes (left/ right/ disp/ "
+                    "splits.json), e.g. ../shared/data/real")
+    ap.add_argument("--split", default="test", help="--table recipe: the split of --root")
+    ap.add_argument("--every", type=int, default=1, help="--table recipe: every N-th scene of the split")
+    ap.add_argument("--adapt-args", default="", help="--table recipe: more arguments for every cststereo adapt")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="docs/experiments/ablations.json")
     ap.add_argument("--work", default="runs/ablation")
@@ -311,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--seeds and --steps must be >= 1")
     if args.crop[0] > args.size[0] or args.crop[1] > args.size[1]:
         ap.error(f"--crop {args.crop} must fit inside --size {args.size}")
+    if args.table == "recipe" and not args.root:
+        ap.error("--table recipe needs --root, a folder of real scenes (e.g. ../shared/data/real)")
     torch.set_num_threads(args.threads)
     from cststereo.data.synthetic.presets import PRESETS
 
@@ -319,16 +380,17 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"unknown synthetic preset(s) {unknown}; known: {', '.join(PRESETS)}")
     t0 = time.time()
-    runner = Runner(args)
-    if args.table == "search":
-        rows, not_run, search = [], [], search_rows(runner, wanted)
+    if args.table == "recipe":
+        rows, not_run, search = recipe_rows(args), [], []
+    elif args.table == "search":
+        rows, not_run, search = [], [], search_rows(Runner(args), wanted)
     else:
-        (rows, not_run), search = table_rows(runner, args.table, args.setting), []
+        (rows, not_run), search = table_rows(Runner(args), args.table, args.setting), []
     data = merge(Path(args.out), rows, search, args)
     if rows:
         print(render(data["rows"], args.table))
     for v in data["verdicts"]:
-        if str(v["table"]) == args.table and v["family"] == args.family:
+        if str(v["table"]) == args.table and (v["family"] == args.family or args.table == "recipe"):
             print(f"Table {v['table']} {v['family']} {v['setting']} {v['metric']}: {v['ordering']}: {v['verdict']}")
     for line in not_run:
         print(f"not run: {line}")

@@ -91,3 +91,42 @@ def test_each_table_runs_end_to_end_and_scores_what_it_says(tmp_path, capsys):
     assert "not run: K=100" in printed and "not run: K=1000" in printed
     rows3 = {r["row"] for r in json.loads(out.read_text())["rows"] if r["table"] == 3}
     assert rows3 == {"K=10", "K=never"}
+
+
+@pytest.mark.slow
+def test_the_recipe_table_runs_adapt_once_per_row_and_seed(tmp_path, capsys):
+    """--table recipe on a one-scene folder (a crop of a real scene), adapt shrunk to 2 steps: every
+    row, the start and SGBM rows, the student's numbers as adapt's report has them; a second call
+    reuses the finished runs."""
+    from cststereo import io
+
+    real = abl.Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+    if not real.is_dir():
+        pytest.skip("needs ../shared/data/real beside the checkout")
+    pytest.importorskip("cv2")
+    root, name = tmp_path / "scenes", "mb2001_tsukuba"
+    for sub in ("left", "right"):
+        (root / sub).mkdir(parents=True)
+        io.write_image(root / sub / f"{name}.png", io.read_image(real / sub / f"{name}.png")[:128, :192])
+    (root / "disp").mkdir()
+    io.write_pfm(root / "disp" / f"{name}.pfm", io.read_disparity(real / "disp" / f"{name}.pfm")[0][:128, :192])
+    (root / "splits.json").write_text(json.dumps({"test": [name]}))
+    shrink = ("--budget 10 --train-scales 0.75 1 --predict-scale 1 --set steps=2 --set crop=[48,96] "
+              "--set batch_size=1 --set select_images=1 --set selection.every=1 --set save_every=1 "
+              "--set train_iters=2 --set filters.iters=2")
+    out, work = tmp_path / "ablations.json", tmp_path / "work"
+    argv = ["--table", "recipe", "--root", str(root), "--seeds", "1", "--threads", "1", "--adapt-args", shrink,
+            "--out", str(out), "--work", str(work)]
+    assert abl.main(argv) == 0
+    rows = {r["row"]: r for r in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {"start", "SGBM", "recipe", "none", "hard", "K=20", "K=50", "anchors alone"}
+    assert all(r["table"] == "recipe" and r["setting"] == "real test" for r in rows.values())
+    adapt = {m["method"]: m for m in json.loads((work / "recipe" / "anchors-alone_s0" / "metrics.json").read_text())["metrics"]}
+    assert rows["anchors alone"]["seeds"][0]["epe"] == adapt["CST student"]["EPE px"]
+    assert rows["SGBM"]["seeds"][0]["epe"] == adapt["SGBM (OpenCV)"]["EPE px"]
+    saved = json.loads((work / "recipe" / "none_s0" / "selftrain" / "config.json").read_text())
+    assert saved["filters"]["mode"] == "none" and saved["anchor"]["method"] == "sgbm"
+    assert json.loads((work / "recipe" / "anchors-alone_s0" / "selftrain" / "config.json").read_text())["anchor"]["fill"] == "none"
+    capsys.readouterr()
+    assert abl.main(argv) == 0  # every run is found made: adapt prints nothing
+    assert "the self-training ran" not in capsys.readouterr().out
