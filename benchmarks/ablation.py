@@ -21,7 +21,8 @@ last one (``last``). Each seed also reports the final teacher's pseudo-labels on
 pairs, weighted as the row weights them: their EPE where the weight > 0.5, the share of the weight
 on labels more than 2 px wrong, and the AUSE of the weights (ties broken at random).
 
-A pair of rows counts as separated when every seed of one lies below every seed of the other
+Each ordering is judged on the selected and on the last student, on EPE and on bad-2. A pair of
+rows counts as separated when every seed of one lies below every seed of the other
 (with 3 seeds a row: p = 1/20 that chance orders them so). An ordering of the paper is
 ``reproduced`` when all its pairs are separated its way, ``contradicted`` when one is separated the
 other way, else ``inside the noise``; such a pair reports the seeds per row that its difference
@@ -203,8 +204,11 @@ def verdicts(rows: list[dict]) -> list[dict]:
                     and r["setting"] == setting}
             if not all(p in have for pair in pairs for p in pair):
                 continue
-            for metric in METRICS:
-                vals = {k: [s[metric] for s in r["seeds"]] for k, r in have.items()}
+            for metric in METRICS + tuple(f"last {m}" for m in METRICS):
+                student, _, key = metric.rpartition(" ")
+                if student and not all("last" in s for p in pairs for x in p for s in have[x]["seeds"]):
+                    continue  # the recipe's rows report the selected student only
+                vals = {k: [s["last"][key] if student else s[key] for s in r["seeds"]] for k, r in have.items()}
                 details, signs = [], []
                 for lo, hi in pairs:
                     sign = separated(vals[lo], vals[hi])
@@ -228,8 +232,9 @@ def _cell(vals: list[float]) -> str:
 
 
 def render(rows: list[dict], table: str) -> str:
-    lines = ["| family | setting | row | seeds | EPE | bad-2 % | last EPE | label EPE (w > 0.5) | "
-             "weight on > 2 px labels | AUSE of weights |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| family | setting | row | seeds | EPE | bad-2 % | kept steps | last EPE | last bad-2 % | "
+             "label EPE (w > 0.5) | weight on > 2 px labels | AUSE of weights |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if str(r["table"]) != table:
             continue
@@ -239,9 +244,10 @@ def render(rows: list[dict], table: str) -> str:
             vals = [(x[sub][key] if sub in x else None) if sub else x.get(key) for x in s]
             return "-" if any(v is None for v in vals) else _cell(vals)
 
+        kept = ", ".join(str(x["selected_step"]) for x in s) if all("selected_step" in x for x in s) else "-"
         lines.append(f"| {r['family']} | {r['setting']} | {r['row']} | {len(s)} | {col('epe')} | {col('bad2')} | "
-                     f"{col('epe', 'last')} | {col('label_epe_kept')} | {col('wrong_weight_share')} | "
-                     f"{col('weights_ause')} |")
+                     f"{kept} | {col('epe', 'last')} | {col('bad2', 'last')} | {col('label_epe_kept')} | "
+                     f"{col('wrong_weight_share')} | {col('weights_ause')} |")
     return "\n".join(lines)
 
 

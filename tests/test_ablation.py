@@ -14,7 +14,7 @@ TINY = ["--seeds", "1", "--size", "64x128", "--crop", "48x96", "--n-train", "3",
 
 def _row(table, row, epes, family="f", setting="s"):
     return {"table": table, "family": family, "setting": setting, "row": row,
-            "seeds": [{"epe": e, "bad2": 10 * e} for e in epes]}
+            "seeds": [{"epe": e, "bad2": 10 * e, "last": {"epe": 3 - e, "bad2": 30 - 10 * e}} for e in epes]}
 
 
 def test_separation_is_every_seed_of_one_row_below_every_seed_of_the_other():
@@ -31,6 +31,7 @@ def test_verdicts_reproduced_contradicted_and_inside_the_noise():
             _row(1, "none", [1.4, 1.5, 1.45])]
     v = {x["metric"]: x for x in abl.verdicts(rows)}
     assert v["epe"]["verdict"] == v["bad2"]["verdict"] == "reproduced"
+    assert v["last epe"]["verdict"] == v["last bad2"]["verdict"] == "contradicted"  # the last students reversed
     assert v["epe"]["ordering"] == "soft < hard < no filter"
     rows[2] = _row(1, "none", [0.8, 0.85, 0.9])  # no filter beats hard: contradicted
     assert abl.verdicts(rows)[0]["verdict"] == "contradicted"
@@ -83,7 +84,8 @@ def test_each_table_runs_end_to_end_and_scores_what_it_says(tmp_path, capsys):
     assert set(rows2) == {"mrpcf", "ipcf", "both", "lrc", "dde"}
     assert rows2["both"]["seeds"] == rows["soft"]["seeds"]
     assert rows2["lrc"]["seeds"][0]["epe"] != rows2["both"]["seeds"][0]["epe"]
-    assert {(v["table"], v["metric"]) for v in data["verdicts"]} == {(1, "epe"), (1, "bad2"), (2, "epe"), (2, "bad2")}
+    assert {(v["table"], v["metric"]) for v in data["verdicts"]} == {
+        (t, m) for t in (1, 2) for m in ("epe", "bad2", "last epe", "last bad2")}
 
     # Table 3: a K at least the run's length is the K = never row, listed as not run
     assert abl.main(["--table", "3", "--steps", "12"] + common) == 0
