@@ -112,6 +112,15 @@ def label_quality(teacher, dataset, fcfg, n: int, seed: int) -> dict:
             "weights_ause": float(np.mean(auses))}
 
 
+def _config_changes(saved: dict, now: dict) -> list[str]:
+    """The keys in which two run configs differ, a key added since ``saved`` was made counting as
+    equal where ``now`` has the value such a run ran with (as a resume judges it)."""
+    from cststereo.engine.trainer import ADDED_KEYS, _lookup, config_diff
+
+    return [k for k in config_diff(saved, now)
+            if not (k in ADDED_KEYS and _lookup(saved, k) == "<absent>" and _lookup(now, k) == ADDED_KEYS[k])]
+
+
 class Runner:
     """Self-training runs of one family on one target, each config and seed run once."""
 
@@ -153,7 +162,7 @@ class Runner:
         config = json.loads(json.dumps(to_dict(cfg)))
         if saved.exists():  # the same run made by another table's command
             prior = json.loads(saved.read_text())
-            if prior["config"] == config and prior["label_images"] == a.label_images:
+            if not _config_changes(prior["config"], config) and prior["label_images"] == a.label_images:
                 self.done[key] = prior["result"]
                 return prior["result"]
         t0 = time.time()
@@ -208,7 +217,8 @@ def verdicts(rows: list[dict]) -> list[dict]:
                 student, _, key = metric.rpartition(" ")
                 if student and not all("last" in s for p in pairs for x in p for s in have[x]["seeds"]):
                     continue  # the recipe's rows report the selected student only
-                vals = {k: [s["last"][key] if student else s[key] for s in r["seeds"]] for k, r in have.items()}
+                vals = {k: [s["last"][key] if student else s[key] for s in have[k]["seeds"]]
+                        for k in {x for pair in pairs for x in pair}}
                 details, signs = [], []
                 for lo, hi in pairs:
                     sign = separated(vals[lo], vals[hi])
@@ -319,15 +329,18 @@ def search_rows(runner: Runner, presets: list[str]) -> list[dict]:
         _, test = runner.specs(preset)
         start = _score(runner.start, test.build())
         seeds = [runner.run(preset, {"filters.mode": "none"}, seed) for seed in range(a.seeds)]
-        change = {m: [s[m] - start[m] for s in seeds] for m in METRICS}
-        beyond = {m: bool(min(abs(c) for c in change[m]) > (statistics.stdev(change[m]) if len(seeds) > 1 else 0)
-                          and (max(change[m]) < 0 or min(change[m]) > 0)) for m in METRICS}
+        change = {f"{who}{m}": [(s["last"] if who else s)[m] - start[m] for s in seeds]
+                  for who in ("", "last ") for m in METRICS}
+        # beyond the spread: every seed moved the same way, each by more than the seeds' spread
+        beyond = {k: bool((max(c) < 0 or min(c) > 0)
+                          and min(abs(x) for x in c) > (statistics.stdev(c) if len(c) > 1 else 0))
+                  for k, c in change.items()}
         out.append({"family": a.family, "target": preset, "source": src, "start": start, "no_filter": seeds,
-                    "change": {m: round(statistics.mean(v), 4) for m, v in change.items()},
+                    "change": {k: round(statistics.mean(v), 4) for k, v in change.items()},
                     "beyond_seed_spread": beyond})
-        print(f"search {a.family} {preset}: start EPE {start['epe']:.3f} (source {src['epe']:.3f}), "
-              f"no filter {statistics.mean(s['epe'] for s in seeds):.3f}; change beyond the spread: {beyond}",
-              flush=True)
+        print(f"search {a.family} {preset}: start EPE {start['epe']:.3f} (source {src['epe']:.3f}); no filter: "
+              + ", ".join(f"{k} {statistics.mean(change[k]):+.3f}{' (beyond the spread)' if beyond[k] else ''}"
+                          for k in change), flush=True)
     return out
 
 

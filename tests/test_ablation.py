@@ -28,7 +28,7 @@ def test_separation_is_every_seed_of_one_row_below_every_seed_of_the_other():
 
 def test_verdicts_reproduced_contradicted_and_inside_the_noise():
     rows = [_row(1, "soft", [1.0, 1.1, 1.05]), _row(1, "hard", [1.2, 1.3, 1.25]),
-            _row(1, "none", [1.4, 1.5, 1.45])]
+            _row(1, "none", [1.4, 1.5, 1.45]), {**_row(1, "start", [1.3]), "seeds": [{"epe": 1.3, "bad2": 13}]}]
     v = {x["metric"]: x for x in abl.verdicts(rows)}
     assert v["epe"]["verdict"] == v["bad2"]["verdict"] == "reproduced"
     assert v["last epe"]["verdict"] == v["last bad2"]["verdict"] == "contradicted"  # the last students reversed
@@ -40,7 +40,7 @@ def test_verdicts_reproduced_contradicted_and_inside_the_noise():
     assert v["verdict"] == "inside the noise"
     assert v["pairs"][1]["separated"] == "no" and v["pairs"][1]["seeds_to_separate"] >= 3
     # an ordering is judged only where all its rows exist, per family and setting
-    assert abl.verdicts(rows[:2]) == []
+    assert abl.verdicts(rows[:2]) == []  # no "none" row
     assert {x["family"] for x in abl.verdicts(rows + [_row(1, "soft", [1.0], family="g")])} == {"f"}
 
 
@@ -76,6 +76,14 @@ def test_each_table_runs_end_to_end_and_scores_what_it_says(tmp_path, capsys):
     assert seed0["wrong_weight_share"] == pytest.approx(float((err > 2).mean()), rel=1e-4)
     assert rows["soft"]["seeds"][0]["wrong_weight_share"] < seed0["wrong_weight_share"]
     assert np.isfinite(rows["soft"]["seeds"][0]["weights_ause"])
+
+    # the search: the no-filter run of Table 1 again (reused), its change from the start
+    assert abl.main(["--table", "search", "--steps", "3", "--presets", "target_weak"] + common) == 0
+    found = json.loads(out.read_text())["search"]
+    assert [(x["family"], x["target"]) for x in found] == [("raft_stereo_tiny", "target_weak")]
+    assert found[0]["no_filter"] == rows["none"]["seeds"]
+    assert found[0]["change"]["epe"] == pytest.approx(seed0["epe"] - rows["start"]["seeds"][0]["epe"], abs=1e-4)
+    assert found[0]["source"]["epe"] < found[0]["start"]["epe"]  # the shift: the start is worse on the target
 
     # Table 2 reuses Table 1's soft run (the same config) for its "both" row, and adds its own
     assert abl.main(["--table", "2", "--steps", "3"] + common) == 0
