@@ -19,7 +19,8 @@ Every run self-trains the shipped ``FAMILY-synth`` (trained on ``source_wide`` +
 it: the student the label-free check selects (the recommended output, ``epe`` / ``bad2``) and the
 last one (``last``). Each seed also reports the final teacher's pseudo-labels on the unlabelled
 pairs, weighted as the row weights them: their EPE where the weight > 0.5, the share of the weight
-on labels more than 2 px wrong, and the AUSE of the weights (ties broken at random).
+on labels more than 2 px wrong, the mean weight (how much of each image trains the student), and
+the AUSE of the weights (ties broken at random).
 
 Each ordering is judged on the selected and on the last student, on EPE and on bad-2. A pair of
 rows counts as separated when every seed of one lies below every seed of the other
@@ -89,12 +90,13 @@ def _score(model, dataset) -> dict:
 
 def label_quality(teacher, dataset, fcfg, n: int, seed: int) -> dict:
     """The teacher's pseudo-labels on ``n`` labelled images, weighted by ``fcfg``: their EPE where
-    the weight > 0.5, the share of the weight on labels > 2 px wrong, the AUSE of the weights."""
+    the weight > 0.5, the share of the weight on labels > 2 px wrong, the mean weight (how much of
+    the image trains the student), the AUSE of the weights."""
     from cststereo import metrics as M
     from cststereo.selftrain.teacher import teacher_pass
 
     rng = np.random.default_rng(seed)
-    err_kept, n_kept, w_wrong, w_sum, auses = 0.0, 0, 0.0, 0.0, []
+    err_kept, n_kept, w_wrong, w_sum, n_valid, auses = 0.0, 0, 0.0, 0.0, 0, []
     for i in range(min(n, len(dataset))):
         s = dataset[i]
         t = teacher_pass(teacher, s.left[None], s.right[None], fcfg)
@@ -104,11 +106,12 @@ def label_quality(teacher, dataset, fcfg, n: int, seed: int) -> dict:
         kept = mask & (w > 0.5)
         err_kept, n_kept = err_kept + float(err[kept].sum()), n_kept + int(kept.sum())
         w_wrong += float((w * (err > 2.0))[mask].sum())
-        w_sum += float(w[mask].sum())
+        w_sum, n_valid = w_sum + float(w[mask].sum()), n_valid + int(mask.sum())
         jitter = w + rng.random(w.shape) * 1e-9  # ties (hard weights, w = 1) in random order
         auses.append(M.confidence_report(jitter, err, mask)["ause"])
     return {"label_epe_kept": err_kept / n_kept if n_kept else None,
             "wrong_weight_share": w_wrong / w_sum if w_sum else None,
+            "mean_weight": w_sum / n_valid if n_valid else None,
             "weights_ause": float(np.mean(auses))}
 
 
@@ -163,8 +166,13 @@ class Runner:
         if saved.exists():  # the same run made by another table's command
             prior = json.loads(saved.read_text())
             if not _config_changes(prior["config"], config) and prior["label_images"] == a.label_images:
-                self.done[key] = prior["result"]
-                return prior["result"]
+                res = prior["result"]
+                if "mean_weight" not in res:  # made before the mean weight was scored: its teacher is kept
+                    res.update(label_quality(load_checkpoint(out / "teacher.safetensors"), train.build(), cfg.filters,
+                                             a.label_images, seed))
+                    saved.write_text(json.dumps({**prior, "result": res}))
+                self.done[key] = res
+                return res
         t0 = time.time()
         paths = selftrain(cfg, out, progress=False, tensorboard=False)
         seconds = time.time() - t0
@@ -243,8 +251,8 @@ def _cell(vals: list[float]) -> str:
 
 def render(rows: list[dict], table: str) -> str:
     lines = ["| family | setting | row | seeds | EPE | bad-2 % | kept steps | last EPE | last bad-2 % | "
-             "label EPE (w > 0.5) | weight on > 2 px labels | AUSE of weights |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "label EPE (w > 0.5) | weight on > 2 px labels | mean weight | AUSE of weights |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if str(r["table"]) != table:
             continue
@@ -257,8 +265,40 @@ def render(rows: list[dict], table: str) -> str:
         kept = ", ".join(str(x["selected_step"]) for x in s) if all("selected_step" in x for x in s) else "-"
         lines.append(f"| {r['family']} | {r['setting']} | {r['row']} | {len(s)} | {col('epe')} | {col('bad2')} | "
                      f"{kept} | {col('epe', 'last')} | {col('bad2', 'last')} | {col('label_epe_kept')} | "
-                     f"{col('wrong_weight_share')} | {col('weights_ause')} |")
+                     f"{col('wrong_weight_share')} | {col('mean_weight')} | {col('weights_ause')} |")
     return "\n".join(lines)
+
+
+def _n(n: int | None) -> str:
+    return "any: equal means" if n is None else "> 1000" if n > 1000 else str(n)
+
+
+def report(data: dict) -> str:
+    """Every table of an ablations JSON, the search and the verdicts, as markdown."""
+    out = []
+    if data.get("search"):
+        out += ["## The search", "", "| family | target | start EPE on the source | start EPE / bad-2 on the target | "
+                "no filter: change of the selected / last student's EPE (beyond the seeds' spread) |",
+                "|---|---|---|---|---|"]
+        for x in data["search"]:
+            b = x["beyond_seed_spread"]
+            chg = " / ".join(f"{x['change'][k]:+.3f}{' (yes)' if b.get(k) else ''}" for k in ("epe", "last epe")
+                             if k in x["change"])
+            out.append(f"| {x['family']} | {x['target']} | {x['source']['epe']:.3f} | {x['start']['epe']:.3f} / "
+                       f"{x['start']['bad2']:.2f} | {chg} |")
+        out.append("")
+    for table in sorted({str(r["table"]) for r in data["rows"]}):
+        out += [f"## Table {table}", "", render(data["rows"], table), ""]
+    out += ["## Verdicts", "", "| table | family | setting | student, metric | the paper's ordering | verdict | "
+            "pairs (means; seeds per row to separate those inside the noise) |", "|---|---|---|---|---|---|---|"]
+    for v in data["verdicts"]:
+        pairs = "; ".join(f"{p['pair']}: {p['means'][0]:.3f} vs {p['means'][1]:.3f}"
+                          + (f" ({p['separated']})" if p["separated"] != "no" else f" (n = {_n(p.get('seeds_to_separate'))})")
+                          for p in v["pairs"])
+        who = v["metric"] if v["metric"].startswith("last") else f"selected {v['metric']}"
+        out.append(f"| {v['table']} | {v['family']} | {v['setting']} | {who} | {v['ordering']} | {v['verdict']} | "
+                   f"{pairs} |")
+    return "\n".join(out)
 
 
 def table_rows(runner: Runner, table: str, setting: str) -> tuple[list[dict], list[str]]:
@@ -361,7 +401,10 @@ def merge(path: Path, rows: list[dict], search: list[dict], args) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--table", choices=["1", "2", "3", "recipe", "search"], required=True)
+    ap.add_argument("--table", choices=["1", "2", "3", "recipe", "search"], default=None,
+                    help="the table to run (its rows are merged into --out)")
+    ap.add_argument("--report", action="store_true",
+                    help="run nothing: print every table, the search and the verdicts of --out as markdown")
     ap.add_argument("--family", default="raft_stereo_tiny", choices=["raft_stereo_tiny", "selective_igev_tiny"],
                     help="the shipped FAMILY-synth is the start")
     ap.add_argument("--setting", default="target_weak", help="the synthetic target preset (Tables 1-3)")
@@ -385,6 +428,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="docs/experiments/ablations.json")
     ap.add_argument("--work", default="runs/ablation")
     args = ap.parse_args(argv)
+    if args.report:
+        print(report(json.loads(Path(args.out).read_text())))
+        return 0
+    if args.table is None:
+        ap.error("give --table 1|2|3|recipe|search (or --report)")
     if args.seeds < 1 or args.steps < 1:
         ap.error("--seeds and --steps must be >= 1")
     if args.crop[0] > args.size[0] or args.crop[1] > args.size[1]:

@@ -74,7 +74,9 @@ def test_each_table_runs_end_to_end_and_scores_what_it_says(tmp_path, capsys):
                           for i in range(2)])
     assert seed0["label_epe_kept"] == pytest.approx(float(err.mean()), rel=1e-4)
     assert seed0["wrong_weight_share"] == pytest.approx(float((err > 2).mean()), rel=1e-4)
+    assert seed0["mean_weight"] == pytest.approx(1.0)
     assert rows["soft"]["seeds"][0]["wrong_weight_share"] < seed0["wrong_weight_share"]
+    assert 0 < rows["soft"]["seeds"][0]["mean_weight"] < 1
     assert np.isfinite(rows["soft"]["seeds"][0]["weights_ause"])
 
     # the search: the no-filter run of Table 1 again (reused), its change from the start
