@@ -148,15 +148,17 @@ class Runner:
         from cststereo.models import load_checkpoint
 
         a = self.args
-        key = (preset, tuple(sorted((k, str(v)) for k, v in overrides.items())), seed)
-        if key in self.done:  # the same config (soft = both = K=100) is one run
-            return self.done[key]
         train, test = self.specs(preset)
-        checks = max(1, a.steps // 4)
-        cfg = SelfTrainConfig.build(
-            init=self.init, datasets=(train,), batch_size=a.batch, crop=a.crop, steps=a.steps, lr=a.lr,
-            seed=seed, save_every=checks, log_every=max(1, a.steps // 10),
-            **{"teacher.ema_every": DEFAULT_K, "selection.images": min(8, a.n_train), **overrides})
+        base = {"init": self.init, "datasets": (train,), "batch_size": a.batch, "crop": a.crop, "steps": a.steps,
+                "lr": a.lr, "seed": seed, "save_every": max(1, a.steps // 4), "log_every": max(1, a.steps // 10),
+                "teacher.ema_every": DEFAULT_K, "selection.images": min(8, a.n_train)}
+        cfg = SelfTrainConfig.build(**{**base, **overrides})
+        default = SelfTrainConfig.build(**base)
+        # an override that leaves the config as it is (both, K=100) names no run: soft = both = K=100
+        overrides = {k: v for k, v in overrides.items() if SelfTrainConfig.build(**{**base, k: v}) != default}
+        key = (preset, tuple(sorted((k, str(v)) for k, v in overrides.items())), seed)
+        if key in self.done:
+            return self.done[key]
         name = "_".join(f"{k.split('.')[-1]}-{v}" for k, v in key[1]) or "soft"
         out = Path(a.work) / a.family / preset / f"{name}_s{seed}"
         saved = out / "ablation_result.json"
