@@ -71,6 +71,7 @@ ORDERINGS["recipe"] = ("with anchors: soft (the recipe) < hard < no filter, and 
                        "(recipe < anchors alone)",
                        [("recipe", "hard"), ("hard", "none"), ("recipe", "anchors alone")])
 METRICS = ("epe", "bad2")
+OPTIONAL_ROWS = {"K=1000"}
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -217,11 +218,13 @@ def verdicts(rows: list[dict]) -> list[dict]:
     """Each paper ordering per (family, setting) and metric, from the rows present."""
     out = []
     groups = sorted({(r["family"], r["setting"]) for r in rows})
-    for table, (claim, pairs) in ORDERINGS.items():
+    for table, (claim, all_pairs) in ORDERINGS.items():
         for family, setting in groups:
             have = {r["row"]: r for r in rows if str(r["table"]) == table and r["family"] == family
                     and r["setting"] == setting}
-            if not all(p in have for pair in pairs for p in pair):
+            # K=1000 is not run when the run is shorter (it is then the K=never row): judged without it
+            pairs = [p for p in all_pairs if not (OPTIONAL_ROWS & set(p) - set(have))]
+            if not pairs or not all(p in have for pair in pairs for p in pair):
                 continue
             for metric in METRICS + tuple(f"last {m}" for m in METRICS):
                 student, _, key = metric.rpartition(" ")
@@ -240,8 +243,11 @@ def verdicts(rows: list[dict]) -> list[dict]:
                                        if sign == 0 else {})})
                 verdict = ("contradicted" if 1 in signs else "reproduced" if all(s == -1 for s in signs)
                            else "inside the noise")
-                out.append({"table": int(table) if table.isdigit() else table, "family": family, "setting": setting, "metric": metric,
-                            "ordering": claim, "verdict": verdict, "pairs": details})
+                out.append({"table": int(table) if table.isdigit() else table, "family": family,
+                            "setting": setting, "metric": metric, "ordering": claim, "verdict": verdict,
+                            "pairs": details,
+                            **({"not_judged": [f"{a} < {b}" for a, b in all_pairs if (a, b) not in pairs]}
+                               if len(pairs) < len(all_pairs) else {})})
     return out
 
 
@@ -293,10 +299,12 @@ def report(data: dict) -> str:
         out += [f"## Table {table}", "", render(data["rows"], table), ""]
     out += ["## Verdicts", "", "| table | family | setting | student, metric | the paper's ordering | verdict | "
             "pairs (means; seeds per row to separate those inside the noise) |", "|---|---|---|---|---|---|---|"]
-    for v in data["verdicts"]:
+    for v in verdicts(data["rows"]):  # as this version judges them
         pairs = "; ".join(f"{p['pair']}: {p['means'][0]:.3f} vs {p['means'][1]:.3f}"
                           + (f" ({p['separated']})" if p["separated"] != "no" else f" (n = {_n(p.get('seeds_to_separate'))})")
                           for p in v["pairs"])
+        if v.get("not_judged"):
+            pairs += "; not run: " + ", ".join(v["not_judged"])
         who = v["metric"] if v["metric"].startswith("last") else f"selected {v['metric']}"
         out.append(f"| {v['table']} | {v['family']} | {v['setting']} | {who} | {v['ordering']} | {v['verdict']} | "
                    f"{pairs} |")

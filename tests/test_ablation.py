@@ -39,6 +39,11 @@ def test_verdicts_reproduced_contradicted_and_inside_the_noise():
     v = abl.verdicts(rows)[0]
     assert v["verdict"] == "inside the noise"
     assert v["pairs"][1]["separated"] == "no" and v["pairs"][1]["seeds_to_separate"] >= 3
+    # Table 3 without K=1000 (not run when the run is shorter: it is then K=never) is judged without it
+    k = [_row(3, "K=100", [1.0, 1.1, 1.05]), _row(3, "K=10", [1.2, 1.3, 1.25]), _row(3, "K=never", [1.4, 1.5, 1.6])]
+    v = abl.verdicts(k)[0]
+    assert v["verdict"] == "reproduced" and v["not_judged"] == ["K=100 < K=1000"] and len(v["pairs"]) == 2
+    assert abl.verdicts(k[1:]) == []
     # an ordering is judged only where all its rows exist, per family and setting
     assert abl.verdicts(rows[:2]) == []  # no "none" row
     assert {x["family"] for x in abl.verdicts(rows + [_row(1, "soft", [1.0], family="g")])} == {"f"}
