@@ -46,6 +46,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from _common import git_commit
+
 DEFAULT_K = 100  # the project's default and the paper's best K: the row K of Tables 1 and 2
 TABLES = {
     "1": [("none", {"filters.mode": "none"}), ("hard", {"filters.mode": "hard"}), ("soft", {})],
@@ -394,7 +396,7 @@ def search_rows(runner: Runner, presets: list[str]) -> list[dict]:
     return out
 
 
-def merge(path: Path, rows: list[dict], search: list[dict], args) -> dict:
+def merge(path: Path, rows: list[dict], search: list[dict], args, minutes: float) -> dict:
     data = json.loads(path.read_text()) if path.exists() else {}
     old = data.get("rows", [])
     keys = {(r["table"], r["family"], r["setting"], r["row"]) for r in rows}
@@ -402,7 +404,8 @@ def merge(path: Path, rows: list[dict], search: list[dict], args) -> dict:
     old_search = [s for s in data.get("search", []) if (s["family"], s["target"]) not in
                   {(x["family"], x["target"]) for x in search}]
     runs = data.get("runs", [])
-    runs.append({k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()})
+    runs.append({**{k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
+                 "commit": git_commit(), "minutes": round(minutes, 1)})
     out = {"rows": merged, "verdicts": verdicts(merged), "search": old_search + search, "runs": runs}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))
@@ -463,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
         rows, not_run, search = [], [], search_rows(Runner(args), wanted)
     else:
         (rows, not_run), search = table_rows(Runner(args), args.table, args.setting), []
-    data = merge(Path(args.out), rows, search, args)
+    data = merge(Path(args.out), rows, search, args, (time.time() - t0) / 60)
     if rows:
         print(render(data["rows"], args.table))
     for v in data["verdicts"]:
