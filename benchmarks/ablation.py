@@ -118,37 +118,31 @@ def label_quality(teacher, dataset, fcfg, n: int, seed: int) -> dict:
             "weights_ause": float(np.mean(auses))}
 
 
-def _config_changes(saved: dict, now: dict) -> list[str]:
-    """The keys in which two run configs differ, a key added since ``saved`` was made counting as
-    equal where ``now`` has the value such a run ran with (as a resume judges it)."""
-    from cststereo.engine.trainer import ADDED_KEYS, _lookup, config_diff
-
-    return [k for k in config_diff(saved, now)
-            if not (k in ADDED_KEYS and _lookup(saved, k) == "<absent>" and _lookup(now, k) == ADDED_KEYS[k])]
-
-
 class Runner:
     """Self-training runs of one family on one target, each config and seed run once."""
 
     def __init__(self, args):
-        from cststereo.engine.batches import DatasetSpec
         from cststereo.models import load_checkpoint, resolve_checkpoint
 
         self.args = args
         self.init = str(resolve_checkpoint(f"{args.family}-synth"))
         self.start = load_checkpoint(self.init)
         self.done: dict[tuple, dict] = {}
-        self.DatasetSpec = DatasetSpec
 
     def specs(self, preset: str):
+        """The unlabelled (train) and the scored (test) pairs of a synthetic preset."""
+        from cststereo.engine.batches import DatasetSpec
+
         a = self.args
-        train = self.DatasetSpec("synthetic", {"preset": preset, "n": a.n_train, "size": list(a.size), "seed": 1000})
-        test = self.DatasetSpec("synthetic", {"preset": preset, "n": a.n_test, "size": list(a.size), "seed": 5000})
+        train = DatasetSpec("synthetic", {"preset": preset, "n": a.n_train, "size": list(a.size), "seed": 1000})
+        test = DatasetSpec("synthetic", {"preset": preset, "n": a.n_test, "size": list(a.size), "seed": 5000})
         return train, test
 
     def run(self, preset: str, overrides: dict, seed: int) -> dict:
+        from cststereo.config import to_dict
         from cststereo.engine.selftrain import SelfTrainConfig, selftrain
-        from cststereo.models import load_checkpoint
+        from cststereo.engine.trainer import run_config_changes
+        from cststereo.models import load_checkpoint, read_checkpoint_metadata
 
         a = self.args
         train, test = self.specs(preset)
@@ -165,26 +159,18 @@ class Runner:
         name = "_".join(f"{k.split('.')[-1]}-{v}" for k, v in key[1]) or "soft"
         out = Path(a.work) / a.family / preset / f"{name}_s{seed}"
         saved = out / "ablation_result.json"
-        from cststereo.config import to_dict
-
         config = json.loads(json.dumps(to_dict(cfg)))
         if saved.exists():  # the same run made by another table's command
             prior = json.loads(saved.read_text())
-            if not _config_changes(prior["config"], config) and prior["label_images"] == a.label_images:
-                res = prior["result"]
-                if "mean_weight" not in res:  # made before the mean weight was scored: its teacher is kept
-                    res.update(label_quality(load_checkpoint(out / "teacher.safetensors"), train.build(), cfg.filters,
-                                             a.label_images, seed))
-                    saved.write_text(json.dumps({**prior, "result": res}))
-                self.done[key] = res
-                return res
+            # as a resume compares configs: a key added since the run was made counts as equal
+            if not run_config_changes(prior["config"], config) and prior["label_images"] == a.label_images:
+                self.done[key] = prior["result"]
+                return prior["result"]
         t0 = time.time()
         paths = selftrain(cfg, out, progress=False, tensorboard=False)
         seconds = time.time() - t0
         test_ds = test.build()
         best = load_checkpoint(paths["best_student"])
-        from cststereo.models import read_checkpoint_metadata
-
         res = {"seed": seed, **_score(best, test_ds),
                "selected_step": int(read_checkpoint_metadata(paths["best_student"]).get("step", -1)),
                "last": _score(load_checkpoint(paths["student"]), test_ds), "seconds": round(seconds, 1)}
@@ -338,7 +324,7 @@ def recipe_rows(args) -> list[dict]:
     import shlex
     import tempfile
 
-    from adapt_real import split_folders
+    from adapt_real import adapt_argv, split_folders
     from cststereo.cli import main as cli
 
     setting = f"real {args.split}" + (f" (every {args.every})" if args.every > 1 else "")
@@ -350,12 +336,9 @@ def recipe_rows(args) -> list[dict]:
             seeds = []
             for seed in range(args.seeds):
                 out = Path(args.work) / "recipe" / f"{name.replace(' ', '-')}_s{seed}"
-                argv = ["adapt", "--left", str(left), "--right", str(right), "--gt", str(disp), "--out", str(out),
-                        "--seed", str(seed), "--threads", str(args.threads), "--no-progress", "--overwrite",
-                        *over, *extra]
                 marker, made = out / "ablation_run.json", {"seed": seed, "args": over + extra}
                 if not (marker.exists() and json.loads(marker.read_text()) == made):  # else: made before
-                    if cli(argv):
+                    if cli(adapt_argv(left, right, disp, out, seed, args.threads, over + extra)):
                         raise SystemExit(f"ablation: cststereo adapt failed for row {name!r} seed {seed}")
                     marker.write_text(json.dumps(made))
                 res = json.loads((out / "metrics.json").read_text())

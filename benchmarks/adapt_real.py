@@ -35,6 +35,12 @@ def split_folders(root: Path, split: str, tmp: Path, every: int = 1) -> tuple[Pa
     return dirs
 
 
+def adapt_argv(left: Path, right: Path, disp: Path, out: Path, seed: int, threads: int, extra: list[str]) -> list[str]:
+    """``cststereo adapt`` on the folders, the ground truth read only to score, into ``out``."""
+    return ["adapt", "--left", str(left), "--right", str(right), "--gt", str(disp), "--out", str(out),
+            "--seed", str(seed), "--threads", str(threads), "--no-progress", "--overwrite", *extra]
+
+
 def merge(results: dict[int, dict]) -> dict:
     """Per method: mean and half-range over seeds of EPE and bad-2; the runs' minutes and steps."""
     def stat(vals):
@@ -71,9 +77,7 @@ def main(argv=None) -> int:
         for seed in args.seeds:
             out = args.work / f"seed{seed}"
             if not args.reuse:
-                rc = cli(["adapt", "--left", str(left), "--right", str(right), "--gt", str(disp), "--out", str(out),
-                          "--seed", str(seed), "--threads", str(args.threads), "--no-progress", "--overwrite",
-                          *args.adapt_args.split()])
+                rc = cli(adapt_argv(left, right, disp, out, seed, args.threads, args.adapt_args.split()))
                 if rc:
                     return rc
             results[seed] = json.loads((out / "metrics.json").read_text())

@@ -436,6 +436,14 @@ def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
     return out
 
 
+def run_config_changes(saved: dict, now: dict) -> list[str]:
+    """The dotted keys in which a run's config ``now`` differs from one ``saved`` earlier; a key
+    added since (``ADDED_KEYS``) that ``saved`` lacks counts as equal where ``now`` has the value
+    such a run ran with."""
+    return [k for k in config_diff(saved, now)
+            if not (k in ADDED_KEYS and _lookup(saved, k) == "<absent>" and _lookup(now, k) == ADDED_KEYS[k])]
+
+
 def holds_run(out: Path) -> bool:
     """True when ``out`` holds the files of a training run (config, log or trainer state)."""
     out = Path(out)
@@ -491,8 +499,7 @@ def check_resume_config(out: Path, cfg_dict: dict, upgrade=None) -> dict:
     saved = json.loads(path.read_text())
     if upgrade is not None and isinstance(saved, dict):
         saved = upgrade(saved)
-    keys = [k for k in config_diff(saved, cfg_dict) if k not in RESUME_MAY_CHANGE
-            and not (k in ADDED_KEYS and _lookup(saved, k) == "<absent>" and _lookup(cfg_dict, k) == ADDED_KEYS[k])]
+    keys = [k for k in run_config_changes(saved, cfg_dict) if k not in RESUME_MAY_CHANGE]
     if keys:
         shown = ", ".join(f"{k} ({_lookup(saved, k)!r} saved, {_lookup(cfg_dict, k)!r} now)" for k in keys[:6])
         more = f" and {len(keys) - 6} more" if len(keys) > 6 else ""
